@@ -1,0 +1,1 @@
+//! Image decoding and preprocessing (being written).

@@ -1,0 +1,1 @@
+//! Strict safetensors reading and atomic writing (being written).
