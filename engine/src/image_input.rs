@@ -1,1 +1,0 @@
-//! Image decoding and preprocessing (being written).
