@@ -1,5 +1,19 @@
 //! stairnet engine: tensors, weight files, graphs, plans, sessions and errors.
+//!
+//! Dependency direction: `ops` (kernels) <- `engine` <- `models` <- `tools`.
 #![warn(missing_docs)]
 
+pub mod error;
+pub mod graph;
 pub mod image_input;
+pub mod model;
+pub mod plan;
+pub mod session;
+pub mod tensor;
 pub mod weight_file;
+pub mod weights;
+
+pub use error::{Error, TensorProblem};
+pub use model::{LayerRow, Model, ModelInfo};
+pub use session::{NonFinitePolicy, Session, SessionOptions};
+pub use tensor::Tensor;

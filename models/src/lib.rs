@@ -1,1 +1,69 @@
-//! placeholder
+//! stairnet architectures: graph builders that turn a weight file into a [`Model`].
+#![warn(missing_docs)]
+
+pub mod mobilenetv2;
+
+use stairnet_engine::weight_file::WeightFile;
+use stairnet_engine::{Error, Model};
+use stairnet_ops::Isa;
+use std::path::Path;
+
+/// Options for building a model.
+#[derive(Clone, Copy, Debug)]
+pub struct BuildOptions {
+    /// Instruction set to pack weights for (capped at what the CPU supports).
+    pub isa: Isa,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions { isa: Isa::detect() }
+    }
+}
+
+/// Architectures this build knows, by the names `--arch` takes.
+pub const ARCHITECTURES: &[&str] = &["mobilenetv2_100", "mobilenet_v2"];
+
+/// The architecture to use: `arch` if given, else the file's `arch` metadata.
+pub fn resolve_arch<'a>(arch: Option<&'a str>, file: &'a WeightFile) -> Result<&'a str, Error> {
+    match arch {
+        Some(a) => Ok(a),
+        None => file.metadata().get("arch").map(|s| s.as_str()).ok_or(Error::MissingArch),
+    }
+}
+
+/// Builds `arch` (or the file's `arch` metadata) from a weight file.
+pub fn build(arch: Option<&str>, file: &WeightFile, opts: &BuildOptions) -> Result<Model, Error> {
+    let name = resolve_arch(arch, file)?;
+    let isa = opts.isa.min(Isa::detect());
+    match name {
+        "mobilenetv2_100" | "mobilenetv2" => mobilenetv2::build(file, mobilenetv2::Layout::Timm, isa),
+        "mobilenet_v2" => mobilenetv2::build(file, mobilenetv2::Layout::Torchvision, isa),
+        _ => Err(Error::UnknownArch { name: name.to_string(), known: ARCHITECTURES.to_vec() }),
+    }
+}
+
+/// Reads a weight file and builds the model.
+pub fn load(arch: Option<&str>, path: &Path, opts: &BuildOptions) -> Result<Model, Error> {
+    let file = WeightFile::read(path)?;
+    build(arch, &file, opts)
+}
+
+/// Class names from metadata `classes` (comma-separated), or the StairNet names for 4
+/// classes, or `class0..` otherwise.
+pub fn class_names(file: &WeightFile, count: usize) -> Result<Vec<String>, Error> {
+    if let Some(s) = file.metadata().get("classes") {
+        let names: Vec<String> = s.split(',').map(|n| n.trim().to_string()).collect();
+        if names.len() != count || names.iter().any(|n| n.is_empty()) {
+            return Err(Error::InvalidConfig {
+                key: "classes".into(),
+                reason: format!("{} names for a {count}-class head", names.len()),
+            });
+        }
+        return Ok(names);
+    }
+    if count == 4 {
+        return Ok(["LG", "LG-IS", "IS", "IS-LG"].iter().map(|s| s.to_string()).collect());
+    }
+    Ok((0..count).map(|i| format!("class{i}")).collect())
+}

@@ -1,0 +1,187 @@
+//! The model graph: nodes over NHWC values, with weights already folded and packed.
+
+use stairnet_ops::f32::conv::PackedConv;
+use stairnet_ops::f32::dwconv::PackedDw;
+use stairnet_ops::f32::gemm::PackedB;
+use stairnet_ops::{Activation, Pad4};
+
+/// Index of a value (an activation tensor) in a [`Graph`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct ValueId(pub usize);
+
+/// How a convolution pads its input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PadSpec {
+    /// Fixed amounts per side (PyTorch models: `k / 2` on every side).
+    Explicit(Pad4),
+    /// TF "SAME": resolved per input size when the plan is built (Keras models).
+    TfSame,
+}
+
+impl PadSpec {
+    /// The four amounts for an input of `h x w`.
+    pub fn resolve(self, h: usize, w: usize, kh: usize, kw: usize, sh: usize, sw: usize) -> Pad4 {
+        match self {
+            PadSpec::Explicit(p) => p,
+            PadSpec::TfSame => Pad4::tf_same(h, w, kh, kw, sh, sw),
+        }
+    }
+}
+
+/// The packed weights of a convolution, in the layout of the kernel family that runs it.
+#[derive(Clone, Debug)]
+pub enum ConvWeights {
+    /// 1x1, stride 1, no padding, one group: a GEMM over pixels.
+    Pointwise(PackedB),
+    /// One filter per channel.
+    Depthwise(PackedDw),
+    /// Anything else (the stem, grouped convs).
+    General(PackedConv),
+}
+
+impl ConvWeights {
+    /// Short name of the kernel family.
+    pub fn family(&self) -> &'static str {
+        match self {
+            ConvWeights::Pointwise(_) => "pointwise",
+            ConvWeights::Depthwise(_) => "depthwise",
+            ConvWeights::General(_) => "conv",
+        }
+    }
+}
+
+/// A 2-D convolution with folded batch norm, fused activation and optional residual input.
+#[derive(Clone, Debug)]
+pub struct Conv {
+    /// Input channels.
+    pub cin: usize,
+    /// Output channels.
+    pub cout: usize,
+    /// Kernel size `(kh, kw)`.
+    pub kernel: (usize, usize),
+    /// Stride `(sh, sw)`.
+    pub stride: (usize, usize),
+    /// Padding rule.
+    pub pad: PadSpec,
+    /// Groups.
+    pub groups: usize,
+    /// Packed weights.
+    pub weights: ConvWeights,
+    /// Bias per output channel (batch norm folded in).
+    pub bias: Vec<f32>,
+    /// Activation after bias and residual.
+    pub act: Activation,
+}
+
+/// A fully connected layer `[n, k] -> [n, m]`.
+#[derive(Clone, Debug)]
+pub struct Dense {
+    /// Input features.
+    pub k: usize,
+    /// Output features.
+    pub m: usize,
+    /// Packed weights.
+    pub weights: PackedB,
+    /// Bias.
+    pub bias: Vec<f32>,
+    /// Activation.
+    pub act: Activation,
+}
+
+/// An operation of the graph.
+#[derive(Clone, Debug)]
+pub enum Op {
+    /// Convolution; inputs: `[x]` or `[x, residual]` (residual added before the activation).
+    Conv(Conv),
+    /// Global average pooling: NHWC `[n, h, w, c]` to `[n, 1, 1, c]`.
+    GlobalAvgPool,
+    /// Dense layer over `[n, 1, 1, k]`.
+    Dense(Dense),
+}
+
+impl Op {
+    /// Short name for tables and logs.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Op::Conv(c) => c.weights.family(),
+            Op::GlobalAvgPool => "global_avg_pool",
+            Op::Dense(_) => "dense",
+        }
+    }
+}
+
+/// One node: an op, its inputs and its output value.
+#[derive(Clone, Debug)]
+pub struct Node {
+    /// Name, from the weight names (`blocks.1.0.conv_dw`).
+    pub name: String,
+    /// The operation.
+    pub op: Op,
+    /// Input values.
+    pub inputs: Vec<ValueId>,
+    /// Output value.
+    pub output: ValueId,
+}
+
+/// A model graph in topological order, single input, single output.
+#[derive(Clone, Debug, Default)]
+pub struct Graph {
+    /// Nodes in execution order.
+    pub nodes: Vec<Node>,
+    /// Number of values (the input is value 0).
+    pub num_values: usize,
+    /// The output value.
+    pub output: ValueId,
+    /// Channels of the input image.
+    pub input_channels: usize,
+}
+
+impl Graph {
+    /// The graph input.
+    pub const INPUT: ValueId = ValueId(0);
+
+    /// An empty graph whose input has `input_channels` channels.
+    pub fn new(input_channels: usize) -> Graph {
+        Graph { nodes: Vec::new(), num_values: 1, output: Graph::INPUT, input_channels }
+    }
+
+    /// Appends a node and returns its output value.
+    pub fn push(&mut self, name: impl Into<String>, op: Op, inputs: Vec<ValueId>) -> ValueId {
+        let output = ValueId(self.num_values);
+        self.num_values += 1;
+        self.nodes.push(Node { name: name.into(), op, inputs, output });
+        self.output = output;
+        output
+    }
+}
+
+impl Conv {
+    /// A convolution from PyTorch-layout weights `[cout, cin / groups, kh, kw]` (row-major in
+    /// `w`), packed for the kernel family its geometry selects: pointwise (1x1, stride 1, no
+    /// padding, one group) runs as a GEMM, depthwise (`groups == cin == cout`) as a
+    /// depthwise kernel, anything else as a direct convolution.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        isa: stairnet_ops::Isa,
+        w: &[f32],
+        cout: usize,
+        cin: usize,
+        kernel: (usize, usize),
+        stride: (usize, usize),
+        pad: PadSpec,
+        groups: usize,
+        bias: Vec<f32>,
+        act: Activation,
+    ) -> Conv {
+        let (kh, kw) = kernel;
+        let no_pad = matches!(pad, PadSpec::Explicit(p) if p == Pad4::default());
+        let weights = if kernel == (1, 1) && stride == (1, 1) && no_pad && groups == 1 {
+            ConvWeights::Pointwise(PackedB::pack_nk(isa, cout, cin, w))
+        } else if groups == cin && groups == cout {
+            ConvWeights::Depthwise(PackedDw::pack(isa, cout, kh, kw, w))
+        } else {
+            ConvWeights::General(PackedConv::pack(isa, cout, cin / groups, kh, kw, w))
+        };
+        Conv { cin, cout, kernel, stride, pad, groups, weights, bias, act }
+    }
+}

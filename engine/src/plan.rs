@@ -1,0 +1,312 @@
+//! Execution plans: shapes, kernel geometry and arena offsets for one input size.
+//!
+//! A plan is built once per (batch, height, width). Every activation gets a fixed range of
+//! one arena, assigned by liveness (a value's range is reused once its last reader ran), so a
+//! steady-state run allocates nothing.
+
+use crate::error::Error;
+use crate::graph::{Graph, Op, ValueId};
+use stairnet_ops::f32::conv::ConvShape;
+use stairnet_ops::f32::dwconv::DwShape;
+use stairnet_ops::pad::conv_out_len;
+use std::ops::Range;
+
+/// Arena ranges start on multiples of this many floats (64 bytes).
+const ALIGN: usize = 16;
+
+/// NHWC shape of a value.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shape {
+    /// Batch.
+    pub n: usize,
+    /// Rows.
+    pub h: usize,
+    /// Columns.
+    pub w: usize,
+    /// Channels.
+    pub c: usize,
+}
+
+impl Shape {
+    /// Element count.
+    pub fn numel(&self) -> usize {
+        self.n * self.h * self.w * self.c
+    }
+
+    /// Elements of one image.
+    pub fn image_len(&self) -> usize {
+        self.h * self.w * self.c
+    }
+}
+
+/// Geometry of one node, resolved for the plan's input size.
+#[derive(Clone, Copy, Debug)]
+pub enum StepGeom {
+    /// GEMM with `m` rows (batch and pixels folded).
+    Gemm {
+        /// Rows.
+        m: usize,
+    },
+    /// Depthwise convolution per image.
+    Depthwise(DwShape),
+    /// General convolution per image.
+    Conv(ConvShape),
+    /// Global average pooling.
+    Pool {
+        /// Pixels per image.
+        hw: usize,
+    },
+}
+
+/// One step of a plan.
+#[derive(Clone, Debug)]
+pub struct Step {
+    /// Index of the node in the graph.
+    pub node: usize,
+    /// Resolved geometry.
+    pub geom: StepGeom,
+    /// Arena ranges of the inputs, in the node's input order.
+    pub inputs: Vec<Range<usize>>,
+    /// Arena range of the output.
+    pub output: Range<usize>,
+    /// Input shape (first input).
+    pub in_shape: Shape,
+    /// Output shape.
+    pub out_shape: Shape,
+    /// Multiply-accumulates of this step.
+    pub macs: u64,
+}
+
+/// A plan for one input size.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    /// Input shape (NHWC).
+    pub input_shape: Shape,
+    /// Steps in execution order.
+    pub steps: Vec<Step>,
+    /// Arena range of the graph input.
+    pub input: Range<usize>,
+    /// Arena range of the graph output.
+    pub output: Range<usize>,
+    /// Shape of the graph output.
+    pub output_shape: Shape,
+    /// Total arena length in floats.
+    pub arena_len: usize,
+    /// Shapes of every value.
+    pub shapes: Vec<Shape>,
+}
+
+fn bad_input(input: Shape, reason: String) -> Error {
+    Error::InputShape {
+        expected: "an image large enough for every layer".into(),
+        found: vec![input.n, input.c, input.h, input.w],
+        reason,
+    }
+}
+
+/// First-fit allocator over one arena; freed blocks are reused.
+struct Arena {
+    /// Free blocks `(start, len)`, sorted by start.
+    free: Vec<(usize, usize)>,
+    len: usize,
+}
+
+impl Arena {
+    fn alloc(&mut self, n: usize) -> Range<usize> {
+        let n = n.div_ceil(ALIGN) * ALIGN;
+        if let Some(i) = self.free.iter().position(|&(_, l)| l >= n) {
+            let (s, l) = self.free[i];
+            if l == n {
+                self.free.remove(i);
+            } else {
+                self.free[i] = (s + n, l - n);
+            }
+            return s..s + n;
+        }
+        // Grow: extend a free block that ends at the arena's end, if any.
+        if let Some(&(s, l)) = self.free.last() {
+            if s + l == self.len {
+                self.free.pop();
+                self.len = s + n;
+                return s..s + n;
+            }
+        }
+        let s = self.len;
+        self.len += n;
+        s..s + n
+    }
+
+    fn release(&mut self, r: Range<usize>) {
+        let pos = self.free.partition_point(|&(s, _)| s < r.start);
+        self.free.insert(pos, (r.start, r.len()));
+        let mut merged: Vec<(usize, usize)> = Vec::with_capacity(self.free.len());
+        for &(s, l) in &self.free {
+            match merged.last_mut() {
+                Some((ms, ml)) if *ms + *ml == s => *ml += l,
+                _ => merged.push((s, l)),
+            }
+        }
+        self.free = merged;
+    }
+}
+
+impl Plan {
+    /// Builds the plan of `graph` for an NHWC input `n x h x w x graph.input_channels`.
+    pub fn new(graph: &Graph, n: usize, h: usize, w: usize) -> Result<Plan, Error> {
+        let input_shape = Shape { n, h, w, c: graph.input_channels };
+        if n == 0 || h == 0 || w == 0 {
+            return Err(bad_input(input_shape, "batch, height and width must be at least 1".into()));
+        }
+        let mut shapes: Vec<Option<Shape>> = vec![None; graph.num_values];
+        shapes[Graph::INPUT.0] = Some(input_shape);
+
+        // Last reader of every value, so its range can be reused afterwards.
+        let mut last_use = vec![0usize; graph.num_values];
+        for (i, node) in graph.nodes.iter().enumerate() {
+            for v in &node.inputs {
+                last_use[v.0] = i;
+            }
+        }
+        last_use[graph.output.0] = usize::MAX;
+
+        let mut arena = Arena { free: Vec::new(), len: 0 };
+        let mut ranges: Vec<Option<Range<usize>>> = vec![None; graph.num_values];
+        let numel = |s: Shape| -> Result<usize, Error> {
+            s.n.checked_mul(s.h)
+                .and_then(|v| v.checked_mul(s.w))
+                .and_then(|v| v.checked_mul(s.c))
+                .filter(|&v| v <= isize::MAX as usize / 8)
+                .ok_or_else(|| bad_input(input_shape, "activation size overflows".into()))
+        };
+        ranges[Graph::INPUT.0] = Some(arena.alloc(numel(input_shape)?));
+
+        let mut steps = Vec::with_capacity(graph.nodes.len());
+        for (i, node) in graph.nodes.iter().enumerate() {
+            let get = |v: ValueId| -> Result<(Shape, Range<usize>), Error> {
+                match (shapes.get(v.0).copied().flatten(), ranges.get(v.0).cloned().flatten()) {
+                    (Some(s), Some(r)) => Ok((s, r)),
+                    _ => Err(Error::InvalidConfig {
+                        key: node.name.clone(),
+                        reason: "graph reads a value before it is written".into(),
+                    }),
+                }
+            };
+            let (x, _) = get(*node.inputs.first().ok_or_else(|| Error::InvalidConfig {
+                key: node.name.clone(),
+                reason: "node has no input".into(),
+            })?)?;
+            let (geom, out, macs) = match &node.op {
+                Op::Conv(c) => {
+                    if x.c != c.cin {
+                        return Err(Error::InvalidConfig {
+                            key: node.name.clone(),
+                            reason: format!("expects {} input channels, gets {}", c.cin, x.c),
+                        });
+                    }
+                    let (kh, kw) = c.kernel;
+                    let (sh, sw) = c.stride;
+                    let pad = c.pad.resolve(x.h, x.w, kh, kw, sh, sw);
+                    let oh = conv_out_len(x.h, kh, sh, pad.top, pad.bottom);
+                    let ow = conv_out_len(x.w, kw, sw, pad.left, pad.right);
+                    let (Some(oh), Some(ow)) = (oh, ow) else {
+                        return Err(bad_input(
+                            input_shape,
+                            format!(
+                                "layer {} gets a {}x{} map, smaller than its kernel",
+                                node.name, x.h, x.w
+                            ),
+                        ));
+                    };
+                    let out = Shape { n: x.n, h: oh, w: ow, c: c.cout };
+                    let macs = (out.numel() as u64) * (kh * kw * (c.cin / c.groups)) as u64;
+                    let geom = match &c.weights {
+                        crate::graph::ConvWeights::Pointwise(_) => StepGeom::Gemm { m: x.n * x.h * x.w },
+                        crate::graph::ConvWeights::Depthwise(_) => StepGeom::Depthwise(DwShape {
+                            h: x.h,
+                            w: x.w,
+                            c: x.c,
+                            kh,
+                            kw,
+                            sh,
+                            sw,
+                            pad,
+                            oh,
+                            ow,
+                        }),
+                        crate::graph::ConvWeights::General(_) => StepGeom::Conv(ConvShape {
+                            h: x.h,
+                            w: x.w,
+                            cin: c.cin,
+                            cout: c.cout,
+                            groups: c.groups,
+                            kh,
+                            kw,
+                            sh,
+                            sw,
+                            pad,
+                            oh,
+                            ow,
+                        }),
+                    };
+                    if let Some(r) = node.inputs.get(1) {
+                        let (rs, _) = get(*r)?;
+                        if rs != out {
+                            return Err(Error::InvalidConfig {
+                                key: node.name.clone(),
+                                reason: format!("residual shape {rs:?} differs from output {out:?}"),
+                            });
+                        }
+                    }
+                    (geom, out, macs)
+                }
+                Op::GlobalAvgPool => {
+                    (StepGeom::Pool { hw: x.h * x.w }, Shape { n: x.n, h: 1, w: 1, c: x.c }, 0)
+                }
+                Op::Dense(d) => {
+                    if x.h * x.w * x.c != d.k {
+                        return Err(Error::InvalidConfig {
+                            key: node.name.clone(),
+                            reason: format!("expects {} features, gets {}", d.k, x.h * x.w * x.c),
+                        });
+                    }
+                    (
+                        StepGeom::Gemm { m: x.n },
+                        Shape { n: x.n, h: 1, w: 1, c: d.m },
+                        (x.n * d.k * d.m) as u64,
+                    )
+                }
+            };
+            let inputs =
+                node.inputs.iter().map(|v| get(*v).map(|(_, r)| r)).collect::<Result<Vec<_>, _>>()?;
+            let output = arena.alloc(numel(out)?);
+            shapes[node.output.0] = Some(out);
+            ranges[node.output.0] = Some(output.clone());
+            // Release inputs whose last reader is this node (after allocating the output,
+            // so that an output never aliases its own inputs).
+            for (j, v) in node.inputs.iter().enumerate() {
+                let first_occurrence = !node.inputs[..j].contains(v);
+                if last_use[v.0] == i && first_occurrence {
+                    if let Some(r) = ranges[v.0].clone() {
+                        arena.release(r);
+                    }
+                }
+            }
+            steps.push(Step { node: i, geom, inputs, output, in_shape: x, out_shape: out, macs });
+        }
+        let input = ranges[Graph::INPUT.0].clone().unwrap_or(0..0);
+        let (Some(output_shape), Some(output)) = (shapes[graph.output.0], ranges[graph.output.0].clone())
+        else {
+            return Err(Error::InvalidConfig {
+                key: "graph".into(),
+                reason: "output is never written".into(),
+            });
+        };
+        let shapes = shapes.into_iter().map(|s| s.unwrap_or(Shape { n: 0, h: 0, w: 0, c: 0 })).collect();
+        Ok(Plan { input_shape, steps, input, output, output_shape, arena_len: arena.len, shapes })
+    }
+
+    /// Total multiply-accumulates of one run.
+    pub fn macs(&self) -> u64 {
+        self.steps.iter().map(|s| s.macs).sum()
+    }
+}

@@ -1,0 +1,325 @@
+//! Sessions: the mutable side of inference (arena, plan cache, thread pool).
+
+use crate::error::Error;
+use crate::graph::{ConvWeights, Op};
+use crate::model::Model;
+use crate::plan::{Plan, Shape, Step, StepGeom};
+use crate::tensor::Tensor;
+use rayon::prelude::*;
+use stairnet_ops::f32::{conv, dwconv, gemm, pool};
+use std::ops::Range;
+use std::sync::Arc;
+
+/// What a session does with NaN or infinite values.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum NonFinitePolicy {
+    /// Reject non-finite inputs with [`Error::NonFiniteInput`] and non-finite outputs with
+    /// [`Error::NonFiniteOutput`].
+    #[default]
+    Error,
+    /// Compute as IEEE arithmetic says and return whatever comes out.
+    Propagate,
+}
+
+/// Options of a session.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SessionOptions {
+    /// Worker threads; 0 = one per available core, 1 = run inline with no pool.
+    pub threads: usize,
+    /// NaN / infinity policy.
+    pub non_finite: NonFinitePolicy,
+}
+
+/// A session: owns its arena and plan; one inference at a time (`&mut self`).
+///
+/// Outputs are bit-identical for every thread count: work is split over output rows only.
+pub struct Session {
+    model: Arc<Model>,
+    opts: SessionOptions,
+    threads: usize,
+    pool: Option<rayon::ThreadPool>,
+    plan: Option<Plan>,
+    arena: Vec<f32>,
+}
+
+impl std::fmt::Debug for Session {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Session")
+            .field("arch", &self.model.info.arch)
+            .field("threads", &self.threads)
+            .finish()
+    }
+}
+
+impl Session {
+    /// A session on `model`.
+    pub fn new(model: Arc<Model>, opts: SessionOptions) -> Result<Session, Error> {
+        let threads = if opts.threads == 0 {
+            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+        } else {
+            opts.threads
+        };
+        let pool = if threads > 1 {
+            Some(rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| {
+                Error::InvalidConfig {
+                    key: "threads".into(),
+                    reason: format!("cannot start thread pool: {e}"),
+                }
+            })?)
+        } else {
+            None
+        };
+        Ok(Session { model, opts, threads, pool, plan: None, arena: Vec::new() })
+    }
+
+    /// The model this session runs.
+    pub fn model(&self) -> &Arc<Model> {
+        &self.model
+    }
+
+    /// Worker threads in use.
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// Builds (or keeps) the plan for NCHW input `n x c x h x w` and sizes the arena.
+    pub fn prepare(&mut self, n: usize, h: usize, w: usize) -> Result<&Plan, Error> {
+        let fits = matches!(&self.plan, Some(p) if p.input_shape.n == n && p.input_shape.h == h && p.input_shape.w == w);
+        if !fits {
+            let plan = self.model.plan(n, h, w)?;
+            if self.arena.len() < plan.arena_len {
+                self.arena.resize(plan.arena_len, 0.0);
+            }
+            self.plan = Some(plan);
+        }
+        match &self.plan {
+            Some(p) => Ok(p),
+            None => Err(Error::InvalidConfig { key: "plan".into(), reason: "no plan".into() }),
+        }
+    }
+
+    /// Runs on an NCHW tensor `[n, c, h, w]`, returning logits `[n, classes]`.
+    pub fn run(&mut self, input: &Tensor) -> Result<Tensor, Error> {
+        let (n, _, _) = self.check_input(input.shape(), input.data().len())?;
+        let classes = self.model.graph_output_channels();
+        let mut out = vec![0.0f32; n * classes];
+        self.run_into(input.shape(), input.data(), &mut out)?;
+        Tensor::new(vec![n, classes], out)
+    }
+
+    /// Runs on NCHW `input` of `shape` into `out` (`n * classes` values). Allocates nothing
+    /// once the plan for this shape exists.
+    pub fn run_into(&mut self, shape: &[usize], input: &[f32], out: &mut [f32]) -> Result<(), Error> {
+        let (n, h, w) = self.check_input(shape, input.len())?;
+        if self.opts.non_finite == NonFinitePolicy::Error {
+            if let Some(index) = input.iter().position(|v| !v.is_finite()) {
+                return Err(Error::NonFiniteInput { index, value: input[index] });
+            }
+        }
+        self.prepare(n, h, w)?;
+        let Some(plan) = self.plan.take() else {
+            return Err(Error::InvalidConfig { key: "plan".into(), reason: "no plan".into() });
+        };
+        let result = self.execute(&plan, input, out);
+        self.plan = Some(plan);
+        result
+    }
+
+    fn check_input(&self, shape: &[usize], len: usize) -> Result<(usize, usize, usize), Error> {
+        let c = self.model.graph.input_channels;
+        let expected = || format!("[N, {c}, H, W] float32");
+        if shape.len() != 4 {
+            return Err(Error::InputShape {
+                expected: expected(),
+                found: shape.to_vec(),
+                reason: format!("rank {} (need 4)", shape.len()),
+            });
+        }
+        if shape[1] != c {
+            return Err(Error::InputShape {
+                expected: expected(),
+                found: shape.to_vec(),
+                reason: format!("{} channels (need {c})", shape[1]),
+            });
+        }
+        let numel = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        if numel != Some(len) {
+            return Err(Error::InputShape {
+                expected: expected(),
+                found: shape.to_vec(),
+                reason: format!("{len} values for this shape"),
+            });
+        }
+        Ok((shape[0], shape[2], shape[3]))
+    }
+
+    fn execute(&mut self, plan: &Plan, input: &[f32], out: &mut [f32]) -> Result<(), Error> {
+        let classes = plan.output_shape.image_len();
+        let n = plan.input_shape.n;
+        if out.len() != n * classes {
+            return Err(Error::InputShape {
+                expected: format!("an output buffer of {} values", n * classes),
+                found: vec![out.len()],
+                reason: "output buffer has the wrong length".into(),
+            });
+        }
+        let arena = &mut self.arena[..plan.arena_len];
+        nchw_to_nhwc(input, plan.input_shape, &mut arena[plan.input.clone()]);
+        let model = &*self.model;
+        let pool = self.pool.as_ref();
+        let threads = self.threads;
+        for step in &plan.steps {
+            run_step(model, step, arena, pool, threads);
+        }
+        out.copy_from_slice(&arena[plan.output.start..plan.output.start + n * classes]);
+        if self.opts.non_finite == NonFinitePolicy::Error {
+            if let Some(index) = out.iter().position(|v| !v.is_finite()) {
+                return Err(Error::NonFiniteOutput { index });
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Model {
+    /// Channels of the graph output (the class count for classifiers).
+    pub fn graph_output_channels(&self) -> usize {
+        self.num_classes()
+    }
+}
+
+fn nchw_to_nhwc(src: &[f32], s: Shape, dst: &mut [f32]) {
+    let hw = s.h * s.w;
+    for b in 0..s.n {
+        let img = &src[b * s.c * hw..(b + 1) * s.c * hw];
+        let out = &mut dst[b * s.c * hw..(b + 1) * s.c * hw];
+        for ch in 0..s.c {
+            let plane = &img[ch * hw..(ch + 1) * hw];
+            for (p, &v) in plane.iter().enumerate() {
+                out[p * s.c + ch] = v;
+            }
+        }
+    }
+}
+
+/// Splits `arena` into the output range (mutable) and up to two input ranges (shared).
+/// The planner guarantees that outputs never overlap inputs.
+fn split_io<'a>(
+    arena: &'a mut [f32],
+    out: &Range<usize>,
+    ins: &[Range<usize>],
+) -> (&'a mut [f32], &'a [f32], Option<&'a [f32]>) {
+    let (left, rest) = arena.split_at_mut(out.start);
+    let (o, right) = rest.split_at_mut(out.len());
+    let (left, right): (&'a [f32], &'a [f32]) = (left, right);
+    let pick = |r: &Range<usize>| -> &'a [f32] {
+        if r.end <= out.start {
+            &left[r.clone()]
+        } else {
+            &right[r.start - out.end..r.end - out.end]
+        }
+    };
+    let a = pick(&ins[0]);
+    let b = ins.get(1).map(pick);
+    (o, a, b)
+}
+
+/// Calls `f(rows, out_chunk)` over disjoint chunks of `rows` rows of `row_len` values,
+/// in parallel when a pool exists. Chunks are multiples of `align` rows.
+fn for_rows<F>(
+    pool: Option<&rayon::ThreadPool>,
+    threads: usize,
+    rows: usize,
+    row_len: usize,
+    align: usize,
+    out: &mut [f32],
+    f: F,
+) where
+    F: Fn(Range<usize>, &mut [f32]) + Sync,
+{
+    let out = &mut out[..rows * row_len];
+    match pool {
+        Some(pool) if rows > align => {
+            let tasks = threads * 4;
+            let chunk = rows.div_ceil(tasks).div_ceil(align) * align;
+            pool.install(|| {
+                out.par_chunks_mut(chunk * row_len).enumerate().for_each(|(i, o)| {
+                    let start = i * chunk;
+                    f(start..start + o.len() / row_len, o)
+                })
+            });
+        }
+        _ => f(0..rows, out),
+    }
+}
+
+fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::ThreadPool>, threads: usize) {
+    let node = &model.graph.nodes[step.node];
+    let (out, x, res) = split_io(arena, &step.output, &step.inputs);
+    let (xs, os) = (step.in_shape, step.out_shape);
+    match (&node.op, step.geom) {
+        (Op::Conv(c), StepGeom::Gemm { m }) => {
+            let ConvWeights::Pointwise(b) = &c.weights else { return };
+            let k = c.cin;
+            let nn = c.cout;
+            for_rows(pool, threads, m, nn, 8, out, |rows, o| {
+                let epi = gemm::Epilogue {
+                    bias: Some(&c.bias),
+                    residual: res.map(|r| (&r[rows.start * nn..rows.end * nn], nn)),
+                    act: c.act,
+                };
+                gemm::gemm(rows.len(), &x[rows.start * k..rows.end * k], k, b, o, nn, &epi);
+            });
+        }
+        (Op::Conv(c), StepGeom::Depthwise(s)) => {
+            let ConvWeights::Depthwise(wt) = &c.weights else { return };
+            let row_len = s.ow * s.c;
+            for_rows(pool, threads, xs.n * s.oh, row_len, 1, out, |rows, o| {
+                for_images(rows, s.oh, |img, r, off| {
+                    let input = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
+                    let o = &mut o[off * row_len..(off + r.len()) * row_len];
+                    dwconv::dwconv(&s, input, wt, &c.bias, c.act, o, r);
+                });
+            });
+        }
+        (Op::Conv(c), StepGeom::Conv(s)) => {
+            let ConvWeights::General(wt) = &c.weights else { return };
+            let row_len = s.ow * s.cout;
+            for_rows(pool, threads, xs.n * s.oh, row_len, 1, out, |rows, o| {
+                for_images(rows, s.oh, |img, r, off| {
+                    let input = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
+                    let o = &mut o[off * row_len..(off + r.len()) * row_len];
+                    conv::conv2d(&s, input, wt, &c.bias, c.act, o, r);
+                });
+            });
+        }
+        (Op::GlobalAvgPool, StepGeom::Pool { hw }) => {
+            for b in 0..xs.n {
+                pool::global_avg_pool(
+                    hw,
+                    xs.c,
+                    &x[b * hw * xs.c..(b + 1) * hw * xs.c],
+                    &mut out[b * xs.c..(b + 1) * xs.c],
+                );
+            }
+        }
+        (Op::Dense(d), StepGeom::Gemm { m }) => {
+            let epi = gemm::Epilogue { bias: Some(&d.bias), residual: None, act: d.act };
+            gemm::gemm(m, &x[..m * d.k], d.k, &d.weights, &mut out[..m * os.c], os.c, &epi);
+        }
+        // The planner pairs every op with its geometry; other pairs cannot occur.
+        _ => {}
+    }
+}
+
+/// Splits a range of global output rows (image-major, `oh` rows per image) into
+/// per-image segments: `f(image, rows within image, offset of the segment in the chunk)`.
+fn for_images(rows: Range<usize>, oh: usize, mut f: impl FnMut(usize, Range<usize>, usize)) {
+    let mut r = rows.start;
+    while r < rows.end {
+        let img = r / oh;
+        let end = ((img + 1) * oh).min(rows.end);
+        f(img, (r - img * oh)..(end - img * oh), r - rows.start);
+        r = end;
+    }
+}

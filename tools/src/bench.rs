@@ -1,0 +1,130 @@
+//! `stairnet bench`: startup and batch-1 latency.
+
+use crate::cli::{parse_isa, CliError};
+use serde_json::json;
+use stairnet::engine::weight_file::WeightFile;
+use stairnet::engine::{SessionOptions, Tensor};
+use stairnet::models;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Arguments of `stairnet bench`.
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// Architecture (default: the weights' `arch` metadata, else mobilenetv2_100).
+    #[arg(long)]
+    arch: Option<String>,
+    /// Weight file; default: seeded random weights.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Square input size (default: the model's).
+    #[arg(long)]
+    input_size: Option<usize>,
+    /// Worker threads (0 = all cores).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Arithmetic precision (f32).
+    #[arg(long, default_value = "f32")]
+    precision: String,
+    /// Timed runs.
+    #[arg(long, default_value_t = 100)]
+    runs: usize,
+    /// Untimed warm-up runs.
+    #[arg(long, default_value_t = 10)]
+    warmup: usize,
+    /// Instruction-set cap (scalar, wide, avx2, avx512).
+    #[arg(long)]
+    isa: Option<String>,
+    /// One JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Peak resident memory of this process in bytes (Linux `VmHWM`), if known.
+fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+pub fn run(a: &BenchArgs) -> Result<(), CliError> {
+    if a.precision != "f32" {
+        return Err(CliError(format!("unsupported --precision `{}` (this build runs f32)", a.precision)));
+    }
+    if a.runs == 0 {
+        return Err(CliError("--runs must be at least 1".into()));
+    }
+    let opts = parse_isa(a.isa.as_deref())?;
+    let t0 = Instant::now();
+    let file = match &a.weights {
+        Some(p) => WeightFile::read(p)?,
+        None => crate::random::random_weights(a.arch.as_deref().unwrap_or("mobilenetv2_100"), 42)?,
+    };
+    let t_read = t0.elapsed();
+    let t1 = Instant::now();
+    let model = Arc::new(models::build(a.arch.as_deref(), &file, &opts)?);
+    drop(file);
+    let (h, w) = a.input_size.map_or(model.info.default_input, |s| (s, s));
+    let mut session = model.session(SessionOptions { threads: a.threads, ..Default::default() })?;
+    let plan = session.prepare(1, h, w)?;
+    let (arena_bytes, macs) = (plan.arena_len * 4, plan.macs());
+    let t_build = t1.elapsed();
+
+    // Deterministic non-trivial input.
+    let n = 3 * h * w;
+    let x = Tensor::new(vec![1, 3, h, w], (0..n).map(|i| ((i * 7919) % 255) as f32 / 127.5 - 1.0).collect())?;
+    let mut out = vec![0.0f32; model.num_classes()];
+    for _ in 0..a.warmup {
+        session.run_into(x.shape(), x.data(), &mut out)?;
+    }
+    let mut times = Vec::with_capacity(a.runs);
+    for _ in 0..a.runs {
+        let t = Instant::now();
+        session.run_into(x.shape(), x.data(), &mut out)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(|p, q| p.total_cmp(q));
+    let median = times[times.len() / 2];
+    let min = times[0];
+    let p90 = times[(times.len() * 9 / 10).min(times.len() - 1)];
+    let rss = peak_rss();
+    let gmacs = macs as f64 / (median * 1e-3) / 1e9;
+    if a.json {
+        println!(
+            "{}",
+            json!({"arch": model.info.arch, "threads": session.threads(), "precision": a.precision,
+            "isa": model.isa.suffix(), "input_size": [h, w], "median_ms": median, "min_ms": min, "p90_ms": p90,
+            "runs": a.runs, "warmup": a.warmup, "inferences_per_s": 1e3 / median, "macs": macs, "gmacs_per_s": gmacs,
+            "startup_ms": (t_read + t_build).as_secs_f64() * 1e3, "read_ms": t_read.as_secs_f64() * 1e3,
+            "build_ms": t_build.as_secs_f64() * 1e3, "arena_bytes": arena_bytes,
+            "weight_bytes_packed": model.packed_weight_bytes(), "peak_rss_bytes": rss})
+        );
+    } else {
+        println!(
+            "{} {}x{} batch 1, {} thread(s), {} kernels, {}",
+            model.info.arch,
+            h,
+            w,
+            session.threads(),
+            model.isa.suffix(),
+            a.precision
+        );
+        println!(
+            "  startup   {:.2} ms (read {:.2} ms, build+pack+plan {:.2} ms)",
+            (t_read + t_build).as_secs_f64() * 1e3,
+            t_read.as_secs_f64() * 1e3,
+            t_build.as_secs_f64() * 1e3
+        );
+        println!("  latency   median {median:.3} ms, min {min:.3} ms, p90 {p90:.3} ms over {} runs", a.runs);
+        println!("  rate      {:.1} inferences/s, {gmacs:.1} GMAC/s", 1e3 / median);
+        println!(
+            "  memory    arena {:.2} MB, packed weights {:.2} MB, peak RSS {}",
+            arena_bytes as f64 / 1e6,
+            model.packed_weight_bytes() as f64 / 1e6,
+            rss.map_or("n/a".into(), |b| format!("{:.1} MB", b as f64 / 1e6))
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,63 @@
+//! `stairnet demo` (also the default with no subcommand): the bundled MobileNetV2 fixture,
+//! run and compared with the PyTorch reference.
+
+use crate::cli::{read_input, CliError};
+use stairnet::engine::weight_file::WeightFile;
+use stairnet::engine::{SessionOptions, Tensor};
+use stairnet::models::{self, BuildOptions};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// The full-size fixture bundled with the repository.
+fn fixture_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/mnv2_timm_224")
+}
+
+pub fn run(threads: usize) -> Result<(), CliError> {
+    let dir = fixture_dir();
+    let weights = dir.join("weights.safetensors");
+    let io = dir.join("io.safetensors");
+    let t0 = Instant::now();
+    let file = WeightFile::read(&weights)?;
+    let model = Arc::new(models::build(None, &file, &BuildOptions::default())?);
+    let startup = t0.elapsed();
+    let x = read_input(&io)?;
+    let reference = WeightFile::read(&io)?;
+    let expected = reference
+        .get("output")
+        .ok_or_else(|| CliError(format!("{}: no tensor `output`", io.display())))?
+        .to_f32()?;
+    let mut session = model.session(SessionOptions { threads, ..Default::default() })?;
+    let y: Tensor = session.run(&x)?;
+    let t1 = Instant::now();
+    let runs = 20;
+    for _ in 0..runs {
+        session.run(&x)?;
+    }
+    let per_run = t1.elapsed().as_secs_f64() * 1e3 / runs as f64;
+    let max_ref = expected.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let max_diff = y.data().iter().zip(&expected).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+    println!("stairnet demo: {} on {}", model.info.arch, weights.display());
+    println!(
+        "  input {:?}, {} thread(s), {} kernels, startup {:.1} ms",
+        x.shape(),
+        session.threads(),
+        model.isa.suffix(),
+        startup.as_secs_f64() * 1e3
+    );
+    for (b, row) in y.data().chunks(model.num_classes()).enumerate() {
+        let best = row.iter().enumerate().fold(0, |bi, (i, v)| if *v > row[bi] { i } else { bi });
+        println!("  image {b}: logits {row:?} -> {}", model.info.classes[best]);
+    }
+    println!("  PyTorch reference  {expected:?}");
+    let rel = max_diff / max_ref.max(f32::MIN_POSITIVE);
+    println!("  max |ours - reference| = {max_diff:.3e} ({rel:.3e} of max|reference|; tolerance 1e-4)");
+    println!("  mean latency {per_run:.2} ms over {runs} runs");
+    if rel > 1e-4 {
+        return Err(CliError(format!(
+            "demo output differs from the reference by {rel:.3e} of max|reference|"
+        )));
+    }
+    Ok(())
+}
