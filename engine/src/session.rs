@@ -125,6 +125,42 @@ impl Session {
         result
     }
 
+    /// Runs like [`Session::run`] and also returns the outputs of the named nodes (NCHW, in
+    /// the order of `nodes`), for localising differences against a reference. Allocates.
+    pub fn run_capture(&mut self, input: &Tensor, nodes: &[&str]) -> Result<(Tensor, Vec<Tensor>), Error> {
+        let (n, h, w) = self.check_input(input.shape(), input.data().len())?;
+        let mut wanted = Vec::with_capacity(nodes.len());
+        for name in nodes {
+            let idx = self.model.graph.nodes.iter().position(|nd| nd.name == *name).ok_or_else(|| {
+                Error::InvalidConfig { key: (*name).to_string(), reason: "no node of that name".into() }
+            })?;
+            wanted.push(idx);
+        }
+        self.prepare(n, h, w)?;
+        let Some(plan) = self.plan.take() else {
+            return Err(Error::InvalidConfig { key: "plan".into(), reason: "no plan".into() });
+        };
+        let arena = &mut self.arena[..plan.arena_len];
+        nchw_to_nhwc(input.data(), plan.input_shape, &mut arena[plan.input.clone()]);
+        let mut captured: Vec<Option<Tensor>> = vec![None; wanted.len()];
+        for step in &plan.steps {
+            run_step(&self.model, step, arena, self.pool.as_ref(), self.threads);
+            for (slot, &idx) in captured.iter_mut().zip(&wanted) {
+                if idx == step.node {
+                    let s = step.out_shape;
+                    let mut t = vec![0.0f32; s.numel()];
+                    nhwc_to_nchw(&arena[step.output.start..step.output.start + s.numel()], s, &mut t);
+                    *slot = Some(Tensor::new(vec![s.n, s.c, s.h, s.w], t)?);
+                }
+            }
+        }
+        let classes = plan.output_shape.image_len();
+        let out = arena[plan.output.start..plan.output.start + n * classes].to_vec();
+        self.plan = Some(plan);
+        let taps = captured.into_iter().map(|t| t.unwrap_or_else(|| Tensor::zeros(vec![0]))).collect();
+        Ok((Tensor::new(vec![n, classes], out)?, taps))
+    }
+
     fn check_input(&self, shape: &[usize], len: usize) -> Result<(usize, usize, usize), Error> {
         let c = self.model.graph.input_channels;
         let expected = || format!("[N, {c}, H, W] float32");
@@ -197,6 +233,17 @@ fn nchw_to_nhwc(src: &[f32], s: Shape, dst: &mut [f32]) {
             let plane = &img[ch * hw..(ch + 1) * hw];
             for (p, &v) in plane.iter().enumerate() {
                 out[p * s.c + ch] = v;
+            }
+        }
+    }
+}
+
+fn nhwc_to_nchw(src: &[f32], s: Shape, dst: &mut [f32]) {
+    let hw = s.h * s.w;
+    for b in 0..s.n {
+        for p in 0..hw {
+            for ch in 0..s.c {
+                dst[(b * s.c + ch) * hw + p] = src[(b * hw + p) * s.c + ch];
             }
         }
     }

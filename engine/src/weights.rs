@@ -160,20 +160,27 @@ impl<'f> WeightReader<'f> {
         }
     }
 
-    /// Reads batch norm `prefix.{weight,bias,running_mean,running_var}` of `c` channels.
-    pub fn batch_norm(&mut self, prefix: &str, c: usize) -> Option<BatchNorm> {
-        let shape = [Some(c)];
+    /// The shape the file gives tensor `canonical`, if it holds it (nothing is checked).
+    pub fn shape_of(&self, canonical: &str) -> Option<Vec<usize>> {
+        self.file.get(&(self.rename)(canonical)).map(|t| t.shape.clone())
+    }
+
+    /// Reads batch norm `prefix.{weight,bias,running_mean,running_var}` of `c` channels
+    /// (`None`: width unknown because an earlier tensor was unusable; the tensors are still
+    /// checked for presence, and `None` is returned).
+    pub fn batch_norm(&mut self, prefix: &str, c: Option<usize>) -> Option<BatchNorm> {
+        let shape = [c];
         let w = self.tensor(&format!("{prefix}.weight"), &shape);
         let b = self.tensor(&format!("{prefix}.bias"), &shape);
         let m = self.read(&format!("{prefix}.running_mean"), &shape);
         let v = self.read(&format!("{prefix}.running_var"), &shape);
-        self.usage.bn_running_stats += 2 * c as u64;
+        self.usage.bn_running_stats += 2 * c.unwrap_or(0) as u64;
         // Accepted as saved by PyTorch, never read.
         let nbt = (self.rename)(&format!("{prefix}.num_batches_tracked"));
         if self.file.get(&nbt).is_some() {
             self.used.insert(nbt);
         }
-        let (w, b, m, v) = (w?.0, b?.0, m?.0, v?.0);
+        let (w, b, m, v, c) = (w?.0, b?.0, m?.0, v?.0, c?);
         if let Some(index) = v.iter().position(|&x| x < 0.0) {
             self.problems.push(TensorProblem::Value {
                 tensor: (self.rename)(&format!("{prefix}.running_var")),

@@ -90,9 +90,13 @@ impl Builder<'_> {
         let cin = self.c;
         let expected =
             if depthwise { [cin, Some(1), Some(k), Some(k)] } else { [cout, cin, Some(k), Some(k)] };
-        let w = self.r.tensor(&format!("{name}.weight"), &expected);
-        let co = w.as_ref().map(|(_, s)| s[0]).or(cout).or(if depthwise { cin } else { None });
-        let bnorm = co.and_then(|co| self.r.batch_norm(bn, co));
+        let wname = format!("{name}.weight");
+        let w = self.r.tensor(&wname, &expected);
+        // When the weight is unusable, keep going with the width the file claims, so that
+        // the rest of the file is still checked and every problem reported.
+        let claimed = self.r.shape_of(&wname).filter(|s| s.len() == 4).map(|s| s[0]);
+        let co = w.as_ref().map(|(_, s)| s[0]).or(cout).or(if depthwise { cin } else { claimed });
+        let bnorm = self.r.batch_norm(bn, co);
         match (w, bnorm, cin) {
             (Some((mut w, shape)), Some(bnorm), Some(cin)) => {
                 let cout = shape[0];
@@ -133,14 +137,8 @@ pub fn build(file: &WeightFile, layout: Layout, isa: Isa) -> Result<Model, Error
     let r = WeightReader::new(file, arch, rename)?;
     let bn_eps = r.bn_eps();
 
-    // Input channels come from the stem (3 for RGB).
-    let mut b = Builder { r, g: Graph::new(3), isa, x: Graph::INPUT, c: None };
-    if let Some(t) = file.get(&rename("conv_stem.weight")) {
-        if t.shape.len() == 4 && t.shape[1] > 0 {
-            b.g.input_channels = t.shape[1];
-            b.c = Some(t.shape[1]);
-        }
-    }
+    // RGB input.
+    let mut b = Builder { r, g: Graph::new(3), isa, x: Graph::INPUT, c: Some(3) };
     b.conv_bn("conv_stem", "bn1", None, 3, 2, false, Activation::Relu6, None);
 
     for (i, &(count, stride)) in STAGES.iter().enumerate() {
