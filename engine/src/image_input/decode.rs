@@ -20,9 +20,7 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<DecodedImage, 
         }
         DetectedFormat::Unknown => return Err(ImageError::UnsupportedImageFormat { detected: None }),
     };
-    if format == ImageFormatName::Png {
-        png_zero_dimension_precheck(bytes)?;
-    }
+    super::structure::check(format, bytes)?;
 
     // Open the decoder with no dimension limits so that we learn the dimensions and can report
     // them; only the header is read here. The allocation limit still applies to whatever the
@@ -103,19 +101,6 @@ fn to_image_format(f: ImageFormatName) -> ImageFormat {
         ImageFormatName::Bmp => ImageFormat::Bmp,
         ImageFormatName::Pnm => ImageFormat::Pnm,
     }
-}
-
-/// The `png` crate rejects a zero width or height in IHDR as a generic format error; read the
-/// IHDR ourselves so that case is [`ImageError::EmptyImage`] like every other format.
-fn png_zero_dimension_precheck(bytes: &[u8]) -> Result<(), ImageError> {
-    if bytes.len() >= 24 && &bytes[12..16] == b"IHDR" {
-        let w = u32::from_be_bytes([bytes[16], bytes[17], bytes[18], bytes[19]]);
-        let h = u32::from_be_bytes([bytes[20], bytes[21], bytes[22], bytes[23]]);
-        if w == 0 || h == 0 {
-            return Err(ImageError::EmptyImage { width: w, height: h });
-        }
-    }
-    Ok(())
 }
 
 fn check_limits(

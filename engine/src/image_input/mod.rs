@@ -51,6 +51,7 @@ use std::path::Path;
 mod decode;
 mod detect;
 pub mod resize;
+mod structure;
 
 pub use decode::{decode_image, read_image};
 pub use detect::{detect_format, DetectedFormat};
