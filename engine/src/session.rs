@@ -204,8 +204,16 @@ impl Session {
         let model = &*self.model;
         let pool = self.pool.as_ref();
         let threads = self.threads;
-        for step in &plan.steps {
-            run_step(model, step, arena, pool, threads);
+        // One entry into the pool per run (not per step): rayon's injector queue allocates a
+        // block every 63 injected jobs, so this keeps runs allocation-free but for that.
+        let run_all = |arena: &mut [f32]| {
+            for step in &plan.steps {
+                run_step(model, step, arena, pool, threads);
+            }
+        };
+        match pool {
+            Some(p) => p.install(|| run_all(arena)),
+            None => run_all(arena),
         }
         out.copy_from_slice(&arena[plan.output.start..plan.output.start + n * classes]);
         if self.opts.non_finite == NonFinitePolicy::Error {
@@ -289,6 +297,7 @@ fn for_rows<F>(
         Some(pool) if rows > align => {
             let tasks = threads * 4;
             let chunk = rows.div_ceil(tasks).div_ceil(align) * align;
+            // Inside `pool.install` (see `execute`), so this runs on the pool's workers.
             pool.install(|| {
                 out.par_chunks_mut(chunk * row_len).enumerate().for_each(|(i, o)| {
                     let start = i * chunk;
