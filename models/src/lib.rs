@@ -22,7 +22,16 @@ impl Default for BuildOptions {
 }
 
 /// Architectures this build knows, by the names `--arch` takes.
-pub const ARCHITECTURES: &[&str] = &["mobilenetv2_100", "mobilenet_v2"];
+///
+/// The timm `mobilenetv2_0xx` widths share one topology; widths are read from the weights.
+pub const ARCHITECTURES: &[&str] = &[
+    "mobilenetv2_100",
+    "mobilenetv2_035",
+    "mobilenetv2_050",
+    "mobilenetv2_075",
+    "mobilenetv2_140",
+    "mobilenet_v2",
+];
 
 /// The architecture to use: `arch` if given, else the file's `arch` metadata.
 pub fn resolve_arch<'a>(arch: Option<&'a str>, file: &'a WeightFile) -> Result<&'a str, Error> {
@@ -37,8 +46,10 @@ pub fn build(arch: Option<&str>, file: &WeightFile, opts: &BuildOptions) -> Resu
     let name = resolve_arch(arch, file)?;
     let isa = opts.isa.min(Isa::detect());
     match name {
-        "mobilenetv2_100" | "mobilenetv2" => mobilenetv2::build(file, mobilenetv2::Layout::Timm, isa),
-        "mobilenet_v2" => mobilenetv2::build(file, mobilenetv2::Layout::Torchvision, isa),
+        "mobilenetv2_100" | "mobilenetv2_035" | "mobilenetv2_050" | "mobilenetv2_075" | "mobilenetv2_140" => {
+            mobilenetv2::build(file, name, mobilenetv2::Layout::Timm, isa)
+        }
+        "mobilenet_v2" => mobilenetv2::build(file, name, mobilenetv2::Layout::Torchvision, isa),
         _ => Err(Error::UnknownArch { name: name.to_string(), known: ARCHITECTURES.to_vec() }),
     }
 }

@@ -124,12 +124,8 @@ impl Builder<'_> {
     }
 }
 
-/// Builds MobileNetV2 from `file` in naming scheme `layout`, packing for `isa`.
-pub fn build(file: &WeightFile, layout: Layout, isa: Isa) -> Result<Model, Error> {
-    let arch = match layout {
-        Layout::Timm => "mobilenetv2_100",
-        Layout::Torchvision => "mobilenet_v2",
-    };
+/// Builds MobileNetV2 named `arch` from `file` in naming scheme `layout`, packing for `isa`.
+pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa) -> Result<Model, Error> {
     let rename: fn(&str) -> String = match layout {
         Layout::Timm => |n| n.to_string(),
         Layout::Torchvision => torchvision_name,
