@@ -34,15 +34,8 @@ impl Activation {
                     x
                 }
             }
-            Activation::Relu6 => {
-                if x < 0.0 {
-                    0.0
-                } else if x > 6.0 {
-                    6.0
-                } else {
-                    x
-                }
-            }
+            // f32::clamp keeps NaN and -0.0, like the comparisons above.
+            Activation::Relu6 => x.clamp(0.0, 6.0),
         }
     }
 }

@@ -13,7 +13,7 @@ pub fn softmax_inplace(x: &mut [f32]) {
         return;
     }
     let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    if max == f32::INFINITY || max == f32::NEG_INFINITY {
+    if max.is_infinite() {
         let n_max = x.iter().filter(|&&v| v == max).count() as f32;
         for v in x.iter_mut() {
             *v = if *v == max { 1.0 / n_max } else { 0.0 };

@@ -87,7 +87,10 @@ pub fn conv2d(
     out: &mut [f32],
     rows: Range<usize>,
 ) {
-    assert!(s.groups > 0 && s.cin % s.groups == 0 && s.cout % s.groups == 0, "conv2d: bad groups");
+    assert!(
+        s.groups > 0 && s.cin.is_multiple_of(s.groups) && s.cout.is_multiple_of(s.groups),
+        "conv2d: bad groups"
+    );
     assert!(input.len() >= s.h * s.w * s.cin, "conv2d: input too short");
     assert!(
         w.cout == s.cout && w.cin_g == s.cin / s.groups && w.kh == s.kh && w.kw == s.kw,

@@ -4,46 +4,182 @@
 //! `A` is row-major `m x k` (an NHWC activation with `k` channels, batch and pixels folded
 //! into `m`), `B` is a weight matrix packed once at load time into [`PackedB`], `C` is
 //! row-major `m x n`. The epilogue is fused: bias, then residual, then activation.
+//!
+//! # Variants
+//! Every kernel is listed in [`VARIANTS`]. The SIMD variants share one driver
+//! (five-loop nest in the style of matrixmultiply / BLIS, without packing `A`):
+//!
+//! ```text
+//! for jc in 0..n step NC            // B block of KC x NC stays in L2
+//!   for pc in 0..k step KC          // K blocking; partial sums go through C
+//!     for ic in 0..m step MR        // MR rows of A (MR x KC, ~24 KiB) stay in L1
+//!       for jr in jc..jc+NC step NR // one register tile: MR x NR accumulators
+//! ```
+//!
+//! `B` is packed in column panels of `NR` columns (row `p` of a panel is `NR` contiguous
+//! values); the last panel is `NR / 2` wide when at most `NR / 2` columns remain (so
+//! `n = 16` or `n = 144` do not waste half an AVX-512 panel) and zero-padded otherwise.
+//!
+//! # Determinism
+//! Each output element is computed by the same sequence of operations (one fused or unfused
+//! multiply-add chain over `k` in order, split at the same `KC` boundaries, then `+ bias`,
+//! `+ residual`, clamp), whatever tile or edge path covers it. Results are therefore
+//! bit-identical however the caller splits the rows of `A`/`C` into chunks.
 
 use crate::{Activation, Isa};
 
+pub mod avx2;
+pub mod avx512;
 pub mod scalar;
+pub mod wide;
+
+/// Descriptor of one GEMM kernel variant: its name, the ISA it needs and its tile.
+#[derive(Debug)]
+pub struct GemmVariant {
+    /// Kernel name as used in logs and bench ids, e.g. `f32_gemm_12x32_avx512`.
+    pub name: &'static str,
+    /// Instruction set the kernel needs.
+    pub isa: Isa,
+    /// Rows of the register tile.
+    pub mr: usize,
+    /// Columns of the register tile (= panel width of the packed B).
+    pub nr: usize,
+    /// K block length (partial sums are stored to C between blocks).
+    pub kc: usize,
+    /// f32 lanes of one SIMD register (1 for scalar).
+    pub lanes: usize,
+    /// Packs a row-major `k x n` matrix into this variant's layout.
+    pack: fn(usize, usize, &[f32]) -> Vec<f32>,
+    /// Minimum packed length for `(k, n)`.
+    packed_len: fn(usize, usize) -> usize,
+    /// The kernel; see [`gemm`] for the preconditions it relies on.
+    run: GemmFn,
+}
+
+/// Signature of a variant's entry point.
+///
+/// # Safety
+/// The caller guarantees what [`gemm`] checks: slices long enough for `m`, the strides and the
+/// shape of `b`; `b.data` at least `packed_len(b.k, b.n)` long in this variant's layout; and
+/// the CPU supports the variant's ISA.
+type GemmFn = unsafe fn(usize, &[f32], usize, &PackedB, &mut [f32], usize, &Epilogue);
+
+impl GemmVariant {
+    /// True when this CPU can run the variant.
+    pub fn is_supported(&self) -> bool {
+        self.isa.is_supported()
+    }
+}
+
+/// All GEMM variants, reference first. Tests and benches iterate this list.
+pub static VARIANTS: &[GemmVariant] =
+    &[scalar::VARIANT, wide::VARIANT, avx2::VARIANT_6X16, avx512::VARIANT_8X32, avx512::VARIANT_12X32];
+
+/// The variant [`PackedB::pack`] picks for each ISA level (the fastest measured one).
+fn default_variant(isa: Isa) -> &'static GemmVariant {
+    match isa {
+        Isa::Scalar => &VARIANTS[0],
+        Isa::Wide => &VARIANTS[1],
+        Isa::Avx2 => &VARIANTS[2],
+        Isa::Avx512 => &VARIANTS[4],
+    }
+}
+
+/// Looks a variant up by its name.
+pub fn variant_by_name(name: &str) -> Option<&'static GemmVariant> {
+    VARIANTS.iter().find(|v| v.name == name)
+}
 
 /// A `k x n` weight matrix packed for one kernel variant.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct PackedB {
     /// Reduction length.
     pub k: usize,
     /// Output columns.
     pub n: usize,
-    /// The variant this buffer was packed for.
+    /// The ISA of the variant this buffer was packed for (informational: dispatch uses the
+    /// variant recorded by the constructor, so this field cannot select a wrong layout).
     pub isa: Isa,
-    /// Packed values; the layout is private to the variant.
+    /// Packed values; the layout is private to the variant (it starts `offset()` values in,
+    /// at a 64-byte boundary, so that panel rows do not straddle cache lines).
     pub data: Vec<f32>,
+    variant: &'static GemmVariant,
+    off: usize,
+}
+
+impl Clone for PackedB {
+    /// Clones into a freshly aligned buffer.
+    fn clone(&self) -> PackedB {
+        let (data, off) = aligned_copy(self.packed());
+        PackedB { k: self.k, n: self.n, isa: self.isa, data, variant: self.variant, off }
+    }
+}
+
+/// Copies `src` into a new vector whose element `off` is 64-byte aligned; returns `(vec, off)`.
+fn aligned_copy(src: &[f32]) -> (Vec<f32>, usize) {
+    let mut v: Vec<f32> = Vec::with_capacity(src.len() + 16);
+    let misalign = (v.as_ptr() as usize / 4) % 16;
+    let off = (16 - misalign) % 16;
+    v.resize(off, 0.0);
+    v.extend_from_slice(src);
+    (v, off)
 }
 
 impl PackedB {
-    /// Packs the row-major `k x n` matrix `b` (`b[kk * n + j]`) for the best variant of `isa`.
+    /// Packs the row-major `k x n` matrix `b` (`b[kk * n + j]`) for the best variant of `isa`
+    /// that this CPU supports (`isa` is a cap: asking for more than the CPU has is not an error).
     ///
     /// # Panics
     /// If `b.len() != k * n` (a planner bug, never user input).
     pub fn pack(isa: Isa, k: usize, n: usize, b: &[f32]) -> PackedB {
+        let isa = isa.min(Isa::detect());
+        PackedB::pack_variant(default_variant(isa), k, n, b).expect("the default variant is supported")
+    }
+
+    /// Packs for one given variant, or `None` when this CPU cannot run it (tests, benches).
+    ///
+    /// # Panics
+    /// If `b.len() != k * n`.
+    pub fn pack_variant(v: &'static GemmVariant, k: usize, n: usize, b: &[f32]) -> Option<PackedB> {
         assert_eq!(b.len(), k * n, "PackedB::pack: b has the wrong length");
-        let _ = isa;
-        PackedB { k, n, isa: Isa::Scalar, data: scalar::pack(k, n, b) }
+        if !v.is_supported() {
+            return None;
+        }
+        let (data, off) = aligned_copy(&(v.pack)(k, n, b));
+        Some(PackedB { k, n, isa: v.isa, data, variant: v, off })
     }
 
     /// Packs from an `n x k` row-major matrix (PyTorch `[out, in]` layout), transposing.
     pub fn pack_nk(isa: Isa, n: usize, k: usize, w: &[f32]) -> PackedB {
         assert_eq!(w.len(), k * n, "PackedB::pack_nk: w has the wrong length");
-        let mut b = vec![0.0f32; k * n];
-        for j in 0..n {
-            for kk in 0..k {
-                b[kk * n + j] = w[j * k + kk];
-            }
-        }
-        PackedB::pack(isa, k, n, &b)
+        PackedB::pack(isa, k, n, &transpose_nk(n, k, w))
     }
+
+    /// The variant whose layout this buffer holds and whose kernel [`gemm`] will run.
+    pub fn variant(&self) -> &'static GemmVariant {
+        self.variant
+    }
+
+    /// Index in `data` where the packed layout starts (leading values are alignment padding).
+    pub fn offset(&self) -> usize {
+        self.off
+    }
+
+    /// The packed layout, without the alignment padding.
+    fn packed(&self) -> &[f32] {
+        &self.data[self.off.min(self.data.len())..]
+    }
+}
+
+/// `w` (`n x k`) to `k x n`.
+fn transpose_nk(n: usize, k: usize, w: &[f32]) -> Vec<f32> {
+    let mut b = vec![0.0f32; k * n];
+    for j in 0..n {
+        for kk in 0..k {
+            b[kk * n + j] = w[j * k + kk];
+        }
+    }
+    b
 }
 
 /// The fused epilogue of a GEMM: `c = act(acc + bias[j] + residual[i, j])`.
@@ -65,14 +201,64 @@ impl Epilogue<'_> {
 }
 
 /// Computes `c[i*ldc + j] = act(sum_k a[i*lda + k] * B[k, j] + bias[j] + res[i*ldr + j])`
-/// for `i < m`, `j < b.n`.
+/// for `i < m`, `j < b.n`, with the kernel `b` was packed for.
+///
+/// Single-threaded; split rows across threads by passing disjoint row blocks of `a`, `c`
+/// and the residual (the result does not depend on the split).
 ///
 /// # Panics
-/// If a slice is too short for `m`, the strides and `b`'s shape (planner bugs).
+/// If a slice is too short for `m`, the strides and `b`'s shape (planner bugs), or if `b.data`
+/// was shortened after packing.
 pub fn gemm(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: usize, epi: &Epilogue) {
     check_args(m, a, lda, b, c, ldc, epi);
-    scalar::gemm(m, a, lda, b, c, ldc, epi)
+    let v = b.variant;
+    // Cheap (a cached load): keeps the ISA guarantee local instead of trusting the constructor.
+    assert!(v.is_supported(), "gemm: {} is not supported by this CPU", v.name);
+    assert!(b.packed().len() >= (v.packed_len)(b.k, b.n), "gemm: packed data too short for {}", v.name);
+    // SAFETY: check_args proved that a, c, bias and residual cover m rows of the given strides
+    // and b's k x n shape; the CPU supports v.isa (asserted above); b.data was packed by v.pack
+    // (the only constructor sets `variant` together with `data`) and is long enough (asserted).
+    unsafe { (v.run)(m, a, lda, b, c, ldc, epi) }
 }
+
+/// Runs the product with an explicit variant on a buffer packed for it.
+///
+/// # Errors
+/// [`VariantMismatch`] when `b` was packed for another variant.
+#[allow(clippy::too_many_arguments)] // the BLAS-style argument list of `gemm` plus the variant
+pub fn gemm_variant(
+    v: &'static GemmVariant,
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+) -> Result<(), VariantMismatch> {
+    if v.name != b.variant.name {
+        return Err(VariantMismatch { expected: v.name, found: b.variant.name });
+    }
+    gemm(m, a, lda, b, c, ldc, epi);
+    Ok(())
+}
+
+/// A packed buffer was handed to a kernel whose layout it does not have.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct VariantMismatch {
+    /// The kernel that was asked for.
+    pub expected: &'static str,
+    /// The kernel the buffer was packed for.
+    pub found: &'static str,
+}
+
+impl std::fmt::Display for VariantMismatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "weights packed for {} cannot run on {}", self.found, self.expected)
+    }
+}
+
+impl std::error::Error for VariantMismatch {}
 
 fn check_args(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &[f32], ldc: usize, epi: &Epilogue) {
     if m == 0 || b.n == 0 {
@@ -86,4 +272,163 @@ fn check_args(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &[f32], ldc: usiz
     if let Some((r, ldr)) = epi.residual {
         assert!(ldr >= b.n && r.len() >= (m - 1) * ldr + b.n, "gemm: residual too short");
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Shared panel layout and driver of the SIMD variants.
+
+/// Width of the panel that starts at column `j0` of an `n`-column matrix.
+fn panel_width(n: usize, j0: usize, nr: usize, half: bool) -> usize {
+    let rem = n - j0;
+    if rem >= nr {
+        nr
+    } else if half && rem <= nr / 2 {
+        nr / 2
+    } else {
+        nr
+    }
+}
+
+/// Packed length of the panel layout: `k * (sum of panel widths)`.
+fn panels_len(k: usize, n: usize, nr: usize, half: bool) -> usize {
+    if n == 0 {
+        return 0;
+    }
+    let last = (n - 1) / nr * nr;
+    k * (last + panel_width(n, last, nr, half))
+}
+
+/// Packs row-major `k x n` into column panels: the panel at column `j0` of width `w` starts
+/// at `k * j0`, and holds `B[p, j0 + jj]` at `k * j0 + p * w + jj` (zero past column `n`).
+fn pack_panels(k: usize, n: usize, b: &[f32], nr: usize, half: bool) -> Vec<f32> {
+    let mut out = vec![0.0f32; panels_len(k, n, nr, half)];
+    let mut j0 = 0;
+    while j0 < n {
+        let w = panel_width(n, j0, nr, half);
+        let cols = w.min(n - j0);
+        for p in 0..k {
+            let dst = k * j0 + p * w;
+            out[dst..dst + cols].copy_from_slice(&b[p * n + j0..p * n + j0 + cols]);
+        }
+        j0 += w;
+    }
+    out
+}
+
+/// Everything one register tile needs. Pointers are at the tile's origin.
+struct TileArgs {
+    /// K steps of this block.
+    kc: usize,
+    /// `A[i0, p0]`, rows `lda` apart.
+    a: *const f32,
+    lda: usize,
+    /// Panel row `p0`, rows `w` apart (w = panel width).
+    b: *const f32,
+    /// `C[i0, j0]`, rows `ldc` apart.
+    c: *mut f32,
+    ldc: usize,
+    /// Valid columns of this panel (`<= w`).
+    ncols: usize,
+    /// First K block: start from zero instead of loading C.
+    first: bool,
+    /// Last K block: apply the epilogue instead of storing raw partial sums.
+    last: bool,
+    /// `bias[j0]` or null.
+    bias: *const f32,
+    /// `residual[i0, j0]` or null, rows `ldr` apart.
+    res: *const f32,
+    ldr: usize,
+    /// Clamp bounds of the activation.
+    lo: f32,
+    hi: f32,
+}
+
+/// One register tile of `rows <= mr` rows over a panel of `w` columns.
+///
+/// # Safety
+/// The pointers of `t` cover `rows` rows of `t.kc` (A), `t.kc` panel rows of `w` (B) and
+/// `t.ncols` columns (C, bias, residual); the CPU supports the tile's ISA.
+type TileFn = unsafe fn(rows: usize, w: usize, t: &TileArgs);
+
+/// Geometry of a SIMD variant for [`drive`].
+struct Geom {
+    mr: usize,
+    nr: usize,
+    half: bool,
+    kc: usize,
+}
+
+/// The loop nest shared by the SIMD variants; see the module docs.
+///
+/// # Safety
+/// The preconditions of [`GemmFn`] for a variant with geometry `g` and tile `tile`.
+#[allow(clippy::too_many_arguments)] // `gemm`'s arguments plus geometry and tile
+unsafe fn drive(
+    g: &Geom,
+    tile: TileFn,
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+) {
+    let (k, n) = (b.k, b.n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    let (lo, hi) = epi.act.bounds();
+    // Keep a KC x NC block of B under ~512 KiB so it stays in L2 while all of M streams by.
+    let nc = ((128 * 1024 / k.clamp(1, g.kc)) / g.nr).max(1) * g.nr;
+    let nblocks = k.div_ceil(g.kc).max(1);
+    let (ap, bp, cp) = (a.as_ptr(), b.packed().as_ptr(), c.as_mut_ptr());
+    let mut jc = 0;
+    while jc < n {
+        let jc_end = (jc + nc).min(n);
+        for blk in 0..nblocks {
+            let p0 = blk * g.kc;
+            let kc = g.kc.min(k - p0.min(k));
+            let mut i0 = 0;
+            while i0 < m {
+                let rows = g.mr.min(m - i0);
+                let mut j0 = jc;
+                while j0 < jc_end {
+                    let w = panel_width(n, j0, g.nr, g.half);
+                    // SAFETY: i0 + rows <= m and p0 + kc <= k keep A inside `a` (check_args);
+                    // the panel at j0 holds k rows of w values from k * j0 (packed_len checked);
+                    // C, bias and residual are addressed at (i0, j0) for ncols = min(w, n - j0)
+                    // columns, inside the slices check_args validated.
+                    unsafe {
+                        let t = TileArgs {
+                            kc,
+                            a: ap.add(i0 * lda + p0),
+                            lda,
+                            b: bp.add(k * j0 + p0 * w),
+                            c: cp.add(i0 * ldc + j0),
+                            ldc,
+                            ncols: w.min(n - j0),
+                            first: blk == 0,
+                            last: blk + 1 == nblocks,
+                            bias: epi.bias.map_or(std::ptr::null(), |s| s.as_ptr().add(j0)),
+                            res: epi
+                                .residual
+                                .map_or(std::ptr::null(), |(r, _)| r.as_ptr().add(i0 * r_ld(epi) + j0)),
+                            ldr: r_ld(epi),
+                            lo,
+                            hi,
+                        };
+                        tile(rows, w, &t);
+                    }
+                    j0 += w;
+                }
+                i0 += rows;
+            }
+        }
+        jc = jc_end;
+    }
+}
+
+fn r_ld(epi: &Epilogue) -> usize {
+    epi.residual.map_or(0, |(_, ld)| ld)
 }

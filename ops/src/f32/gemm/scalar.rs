@@ -1,6 +1,20 @@
 //! Reference GEMM: plain loops over a row-major `k x n` B.
 
-use super::{Epilogue, PackedB};
+use super::{Epilogue, GemmVariant, PackedB};
+use crate::Isa;
+
+/// The reference: one element at a time, `acc += a * b` (unfused) over `k` in order.
+pub(super) const VARIANT: GemmVariant = GemmVariant {
+    name: "f32_gemm_1x1_scalar",
+    isa: Isa::Scalar,
+    mr: 1,
+    nr: 1,
+    kc: usize::MAX,
+    lanes: 1,
+    pack,
+    packed_len: |k, n| k * n,
+    run: gemm,
+};
 
 /// Scalar packing is the identity: row-major `k x n`.
 pub fn pack(k: usize, n: usize, b: &[f32]) -> Vec<f32> {
@@ -14,7 +28,7 @@ pub fn gemm(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: us
         for j in 0..n {
             let mut acc = 0.0f32;
             for kk in 0..k {
-                acc += a[i * lda + kk] * b.data[kk * n + j];
+                acc += a[i * lda + kk] * b.data[b.offset() + kk * n + j];
             }
             if let Some(bias) = epi.bias {
                 acc += bias[j];

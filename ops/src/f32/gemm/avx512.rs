@@ -1,0 +1,207 @@
+//! AVX-512F GEMM: 32-column panels (two zmm), `MR x 32` register tile with A broadcast,
+//! masked loads/stores for column edges, 16-column half panel for narrow tails.
+//!
+//! Why it wins: an `MR x 32` tile needs `MR` broadcasts and 2 panel loads per `2 * MR` FMAs,
+//! so at `MR = 12` the two FMA ports, not the load ports, are the limit (24 of 32 zmm hold
+//! accumulators). Measured on Intel(R) Xeon(R) Processor (family 6 model 167, 2 shared
+//! cores, noisy): see the figures in the docs of [`VARIANT_12X32`] and [`VARIANT_8X32`].
+
+use super::{drive, pack_panels, panels_len, Epilogue, GemmVariant, Geom, PackedB, TileArgs};
+use crate::Isa;
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+const NR: usize = 32;
+const KC: usize = 512;
+
+/// `f32_gemm_12x32_avx512`, the default AVX-512 kernel.
+///
+/// 12 rows x 32 columns: 24 accumulators, 2 B registers, one broadcast register.
+/// Indicative (Intel(R) Xeon(R) Processor, model 167, best of 15 runs on a shared 2-core VM,
+/// AVX-512 FMA peak ~208 GFLOP/s): 169 GFLOP/s at m=196 k=576 n=96, 160 at m=49 k=320 n=1280,
+/// 130 at m=3136 k=24 n=144, 104 at m=12544 k=32 n=16; 1.6x the AVX2 6x16 kernel, ~5x `wide`,
+/// and 3-6% ahead of the 8x32 tile on every shape but m=12544 k=16 n=96. Aligning the packed
+/// panels to 64 bytes was worth 5-10% (no cache-line-split loads).
+pub(super) const VARIANT_12X32: GemmVariant = GemmVariant {
+    name: "f32_gemm_12x32_avx512",
+    isa: Isa::Avx512,
+    mr: 12,
+    nr: NR,
+    kc: KC,
+    lanes: 16,
+    pack: pack32,
+    packed_len: len32,
+    run: gemm_12x32,
+};
+
+/// `f32_gemm_8x32_avx512`: the same kernel with an 8-row tile (16 accumulators).
+///
+/// Kept for comparison: fewer rows mean fewer wasted rows on `m = 49` or `m = 196` tails, but
+/// a higher load/FMA ratio (10 loads per 16 FMAs instead of 14 per 24). Indicative, same
+/// machine: 97-161 GFLOP/s on the MobileNetV2 shapes, within a few % of 12x32 and usually behind.
+pub(super) const VARIANT_8X32: GemmVariant = GemmVariant {
+    name: "f32_gemm_8x32_avx512",
+    isa: Isa::Avx512,
+    mr: 8,
+    nr: NR,
+    kc: KC,
+    lanes: 16,
+    pack: pack32,
+    packed_len: len32,
+    run: gemm_8x32,
+};
+
+fn pack32(k: usize, n: usize, b: &[f32]) -> Vec<f32> {
+    pack_panels(k, n, b, NR, true)
+}
+
+fn len32(k: usize, n: usize) -> usize {
+    panels_len(k, n, NR, true)
+}
+
+/// # Safety
+/// See [`super::GemmFn`]; the CPU supports AVX-512F.
+unsafe fn gemm_12x32(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+) {
+    let g = Geom { mr: 12, nr: NR, half: true, kc: KC };
+    // SAFETY: forwarded preconditions; `tile` is this file's AVX-512 tile, supported per caller.
+    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi) }
+}
+
+/// # Safety
+/// See [`super::GemmFn`]; the CPU supports AVX-512F.
+unsafe fn gemm_8x32(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: usize, epi: &Epilogue) {
+    let g = Geom { mr: 8, nr: NR, half: true, kc: KC };
+    // SAFETY: forwarded preconditions; `tile` is this file's AVX-512 tile, supported per caller.
+    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi) }
+}
+
+/// Dispatches `rows x w` to the monomorphised tile.
+///
+/// # Safety
+/// See [`super::TileFn`]; `rows <= 12`, `w` is 16 or 32, the CPU supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+unsafe fn tile(rows: usize, w: usize, t: &TileArgs) {
+    // SAFETY: forwarded preconditions of TileFn; each arm's MR equals `rows`, NV * 16 equals w.
+    unsafe {
+        match (w, rows) {
+            (32, 12) => tile_mxn::<12, 2>(t),
+            (32, 11) => tile_mxn::<11, 2>(t),
+            (32, 10) => tile_mxn::<10, 2>(t),
+            (32, 9) => tile_mxn::<9, 2>(t),
+            (32, 8) => tile_mxn::<8, 2>(t),
+            (32, 7) => tile_mxn::<7, 2>(t),
+            (32, 6) => tile_mxn::<6, 2>(t),
+            (32, 5) => tile_mxn::<5, 2>(t),
+            (32, 4) => tile_mxn::<4, 2>(t),
+            (32, 3) => tile_mxn::<3, 2>(t),
+            (32, 2) => tile_mxn::<2, 2>(t),
+            (32, 1) => tile_mxn::<1, 2>(t),
+            (16, 12) => tile_mxn::<12, 1>(t),
+            (16, 11) => tile_mxn::<11, 1>(t),
+            (16, 10) => tile_mxn::<10, 1>(t),
+            (16, 9) => tile_mxn::<9, 1>(t),
+            (16, 8) => tile_mxn::<8, 1>(t),
+            (16, 7) => tile_mxn::<7, 1>(t),
+            (16, 6) => tile_mxn::<6, 1>(t),
+            (16, 5) => tile_mxn::<5, 1>(t),
+            (16, 4) => tile_mxn::<4, 1>(t),
+            (16, 3) => tile_mxn::<3, 1>(t),
+            (16, 2) => tile_mxn::<2, 1>(t),
+            (16, 1) => tile_mxn::<1, 1>(t),
+            _ => unreachable!("avx512 gemm tile {rows}x{w}"),
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn tile(_rows: usize, _w: usize, _t: &TileArgs) {
+    unreachable!("AVX-512 is never detected off x86-64")
+}
+
+/// Mask of the valid lanes of vector `v` when `ncols` columns are valid.
+#[inline]
+fn lane_mask(ncols: usize, v: usize) -> u16 {
+    let cnt = ncols.saturating_sub(v * 16).min(16);
+    ((1u32 << cnt) - 1) as u16
+}
+
+/// One `MR x (NV * 16)` tile.
+///
+/// # Safety
+/// See [`super::TileFn`] with `rows = MR`, `w = NV * 16`; the CPU supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
+    let mut mask = [0u16; NV];
+    for (v, mk) in mask.iter_mut().enumerate() {
+        *mk = lane_mask(t.ncols, v);
+    }
+    let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+    // SAFETY (whole body): the caller guarantees A covers MR rows x kc, B covers kc panel rows
+    // of NV * 16 values, and C / bias / residual cover MR rows x ncols; masked accesses touch
+    // only the first ncols columns.
+    unsafe {
+        if !t.first {
+            for (i, row) in acc.iter_mut().enumerate() {
+                for (v, x) in row.iter_mut().enumerate() {
+                    *x = _mm512_maskz_loadu_ps(mask[v], t.c.add(i * t.ldc + v * 16));
+                }
+            }
+        }
+        let mut bp = t.b;
+        let mut ap = t.a;
+        for _ in 0..t.kc {
+            let mut bv = [_mm512_setzero_ps(); NV];
+            for (v, x) in bv.iter_mut().enumerate() {
+                *x = _mm512_loadu_ps(bp.add(v * 16));
+            }
+            for (i, row) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*ap.add(i * t.lda));
+                for (v, x) in row.iter_mut().enumerate() {
+                    *x = _mm512_fmadd_ps(av, bv[v], *x);
+                }
+            }
+            bp = bp.add(NV * 16);
+            ap = ap.add(1);
+        }
+        if !t.last {
+            for (i, row) in acc.iter().enumerate() {
+                for (v, x) in row.iter().enumerate() {
+                    _mm512_mask_storeu_ps(t.c.add(i * t.ldc + v * 16), mask[v], *x);
+                }
+            }
+            return;
+        }
+        let lo = _mm512_set1_ps(t.lo);
+        let hi = _mm512_set1_ps(t.hi);
+        let mut bias = [_mm512_setzero_ps(); NV];
+        if !t.bias.is_null() {
+            for (v, x) in bias.iter_mut().enumerate() {
+                *x = _mm512_maskz_loadu_ps(mask[v], t.bias.add(v * 16));
+            }
+        }
+        for (i, row) in acc.iter().enumerate() {
+            for (v, &x) in row.iter().enumerate() {
+                let mut y = x;
+                if !t.bias.is_null() {
+                    y = _mm512_add_ps(y, bias[v]);
+                }
+                if !t.res.is_null() {
+                    y = _mm512_add_ps(y, _mm512_maskz_loadu_ps(mask[v], t.res.add(i * t.ldr + v * 16)));
+                }
+                // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
+                y = _mm512_min_ps(hi, _mm512_max_ps(lo, y));
+                _mm512_mask_storeu_ps(t.c.add(i * t.ldc + v * 16), mask[v], y);
+            }
+        }
+    }
+}

@@ -1,0 +1,283 @@
+//! Every GEMM variant against the scalar reference, on shapes drawn around the tiles.
+
+mod common;
+
+use common::{assert_detection_matches_cpu, assert_ran_all_supported, close, tolerance, Rng};
+use proptest::prelude::*;
+use stairnet_ops::f32::gemm::{gemm, scalar, Epilogue, PackedB, VARIANTS};
+use stairnet_ops::{Activation, Isa};
+
+/// One drawn problem.
+#[derive(Clone, Debug)]
+struct Case {
+    m: usize,
+    k: usize,
+    n: usize,
+    /// Extra row stride of A, C and the residual beyond k / n.
+    pad_a: usize,
+    pad_c: usize,
+    bias: bool,
+    residual: bool,
+    act: Activation,
+    seed: u64,
+}
+
+struct Data {
+    a: Vec<f32>,
+    b: Vec<f32>,
+    bias: Vec<f32>,
+    res: Vec<f32>,
+    lda: usize,
+    ldc: usize,
+}
+
+fn data(c: &Case) -> Data {
+    let mut rng = Rng::new(c.seed);
+    let lda = c.k + c.pad_a;
+    let ldc = c.n + c.pad_c;
+    Data {
+        a: rng.values(c.m * lda),
+        b: rng.values(c.k * c.n),
+        bias: rng.values(c.n),
+        res: rng.values(c.m * ldc),
+        lda,
+        ldc,
+    }
+}
+
+fn epi<'a>(c: &Case, d: &'a Data) -> Epilogue<'a> {
+    Epilogue {
+        bias: c.bias.then_some(&d.bias[..]),
+        residual: c.residual.then_some((&d.res[..], d.ldc)),
+        act: c.act,
+    }
+}
+
+/// Runs every supported variant on `c` and checks it against the reference; returns the names
+/// of the variants that ran.
+fn check(c: &Case) -> Result<Vec<&'static str>, String> {
+    let d = data(c);
+    let e = epi(c, &d);
+    let reference = PackedB::pack(Isa::Scalar, c.k, c.n, &d.b);
+    let mut want = vec![f32::NAN; c.m * d.ldc];
+    scalar::gemm(c.m, &d.a, d.lda, &reference, &mut want, d.ldc, &e);
+    let mut ran = Vec::new();
+    for v in VARIANTS {
+        let Some(pb) = PackedB::pack_variant(v, c.k, c.n, &d.b) else { continue };
+        ran.push(v.name);
+        // NaN sentinels: an element the kernel forgets to write stays NaN and fails.
+        let mut got = vec![f32::NAN; c.m * d.ldc];
+        gemm(c.m, &d.a, d.lda, &pb, &mut got, d.ldc, &e);
+        for i in 0..c.m {
+            for j in 0..d.ldc {
+                let g = got[i * d.ldc + j];
+                if j >= c.n {
+                    if !g.is_nan() {
+                        return Err(format!("{}: wrote padding column ({i}, {j}) of {c:?}", v.name));
+                    }
+                    continue;
+                }
+                let mut s: f64 = (0..c.k).map(|p| (d.a[i * d.lda + p] * d.b[p * c.n + j]).abs() as f64).sum();
+                if c.bias {
+                    s += d.bias[j].abs() as f64;
+                }
+                if c.residual {
+                    s += d.res[i * d.ldc + j].abs() as f64;
+                }
+                let w = want[i * d.ldc + j];
+                if !close(g, w, tolerance(c.k, s)) {
+                    return Err(format!(
+                        "{}: ({i}, {j}) got {g} want {w} tol {} in {c:?}",
+                        v.name,
+                        tolerance(c.k, s)
+                    ));
+                }
+            }
+        }
+        // Row chunking must not change a single bit: split M at pseudo-random points.
+        let mut rng = Rng::new(c.seed ^ 0x5eed);
+        let mut chunked = vec![f32::NAN; c.m * d.ldc];
+        let mut i0 = 0;
+        while i0 < c.m {
+            let rows = 1 + rng.below(c.m - i0);
+            let e2 = Epilogue {
+                bias: e.bias,
+                residual: e.residual.map(|(r, ld)| (&r[i0 * ld..], ld)),
+                act: e.act,
+            };
+            gemm(rows, &d.a[i0 * d.lda..], d.lda, &pb, &mut chunked[i0 * d.ldc..], d.ldc, &e2);
+            i0 += rows;
+        }
+        if got.iter().zip(&chunked).any(|(x, y)| x.to_bits() != y.to_bits()) {
+            return Err(format!("{}: row chunking changed the result of {c:?}", v.name));
+        }
+    }
+    Ok(ran)
+}
+
+fn around_tiles() -> impl Strategy<Value = usize> {
+    prop_oneof![
+        Just(1usize),
+        Just(2),
+        Just(5),
+        Just(6),
+        Just(7),
+        Just(8),
+        Just(9),
+        Just(11),
+        Just(12),
+        Just(13),
+        Just(15),
+        Just(16),
+        Just(17),
+        Just(23),
+        Just(24),
+        Just(31),
+        Just(32),
+        Just(33),
+        Just(47),
+        Just(97),
+        1usize..70,
+    ]
+}
+
+fn big_k() -> impl Strategy<Value = usize> {
+    prop_oneof![4 => around_tiles(), 1 => Just(511usize), 1 => Just(512usize), 1 => Just(513usize), 1 => Just(1280usize)]
+}
+
+fn big_n() -> impl Strategy<Value = usize> {
+    prop_oneof![4 => around_tiles(), 1 => Just(144usize), 1 => Just(160usize), 1 => Just(1280usize)]
+}
+
+fn act() -> impl Strategy<Value = Activation> {
+    prop_oneof![Just(Activation::None), Just(Activation::Relu), Just(Activation::Relu6)]
+}
+
+fn case() -> impl Strategy<Value = Case> {
+    (
+        around_tiles(),
+        big_k(),
+        big_n(),
+        0usize..3,
+        0usize..3,
+        any::<bool>(),
+        any::<bool>(),
+        act(),
+        any::<u64>(),
+    )
+        .prop_filter("keep one case under ~4M MACs", |t| t.0 * t.1 * t.2 <= 4_000_000)
+        .prop_map(|(m, k, n, pad_a, pad_c, bias, residual, act, seed)| Case {
+            m,
+            k,
+            n,
+            pad_a,
+            pad_c,
+            bias,
+            residual,
+            act,
+            seed,
+        })
+}
+
+fn all() -> Vec<(&'static str, Isa)> {
+    VARIANTS.iter().map(|v| (v.name, v.isa)).collect()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
+
+    #[test]
+    fn gemm_variants_match_reference(c in case()) {
+        let ran = check(&c).map_err(TestCaseError::fail)?;
+        let want: Vec<&str> = VARIANTS.iter().filter(|v| v.is_supported()).map(|v| v.name).collect();
+        prop_assert_eq!(ran, want);
+    }
+}
+
+#[test]
+fn gemm_all_supported_variants_exercised() {
+    assert_detection_matches_cpu();
+    let c = Case {
+        m: 13,
+        k: 17,
+        n: 33,
+        pad_a: 1,
+        pad_c: 2,
+        bias: true,
+        residual: true,
+        act: Activation::Relu6,
+        seed: 7,
+    };
+    let ran = check(&c).unwrap();
+    eprintln!("gemm variants exercised on this host ({:?}): {ran:?}", Isa::detect());
+    assert_ran_all_supported(&ran, &all());
+}
+
+#[test]
+fn gemm_k_zero_writes_bias_and_residual() {
+    for n in [1, 16, 17, 33] {
+        let c = Case {
+            m: 3,
+            k: 0,
+            n,
+            pad_a: 0,
+            pad_c: 0,
+            bias: true,
+            residual: true,
+            act: Activation::None,
+            seed: 3,
+        };
+        check(&c).unwrap();
+    }
+}
+
+#[test]
+fn gemm_mobilenet_shapes() {
+    for (m, k, n) in
+        [(97, 24, 144), (97, 144, 24), (49, 160, 960), (49, 960, 160), (49, 320, 1280), (101, 16, 96)]
+    {
+        let c = Case {
+            m,
+            k,
+            n,
+            pad_a: 0,
+            pad_c: 0,
+            bias: true,
+            residual: n == 24,
+            act: Activation::Relu6,
+            seed: 11,
+        };
+        check(&c).unwrap();
+    }
+}
+
+#[test]
+fn gemm_nan_and_inf_propagate() {
+    // NaN in A must reach C through every activation, and +inf must keep its sign.
+    let k = 5;
+    let n = 17;
+    let mut a = vec![1.0f32; 2 * k];
+    a[1] = f32::NAN;
+    a[k + 2] = f32::INFINITY;
+    let b = vec![0.5f32; k * n];
+    for v in VARIANTS.iter().filter(|v| v.is_supported()) {
+        for act in [Activation::None, Activation::Relu, Activation::Relu6] {
+            let pb = PackedB::pack_variant(v, k, n, &b).unwrap();
+            let mut c = vec![0.0; 2 * n];
+            gemm(2, &a, k, &pb, &mut c, n, &Epilogue { bias: None, residual: None, act });
+            assert!(c[..n].iter().all(|x| x.is_nan()), "{} {act:?}", v.name);
+            let want = if act == Activation::Relu6 { 6.0 } else { f32::INFINITY };
+            assert!(c[n..].iter().all(|&x| x == want), "{} {act:?}", v.name);
+        }
+    }
+}
+
+#[test]
+fn gemm_variant_mismatch_is_typed() {
+    use stairnet_ops::f32::gemm::gemm_variant;
+    let b = PackedB::pack(Isa::Scalar, 2, 2, &[1.0; 4]);
+    let other = VARIANTS.iter().find(|v| v.isa != Isa::Scalar).unwrap();
+    let mut c = [0.0; 2];
+    let err = gemm_variant(other, 1, &[1.0, 1.0], 2, &b, &mut c, 2, &Epilogue::none()).unwrap_err();
+    assert_eq!(err.found, "f32_gemm_1x1_scalar");
+}
