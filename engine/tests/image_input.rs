@@ -1018,6 +1018,33 @@ fn downscale_4x4_to_2x2_is_antialiased_triangle() {
     assert_close(&plane255(&t, 2, 2, 2), &[77.0; 4], 1e-4, "B");
 }
 
+/// PIL 13.0 reference: `Image.fromarray(channel.astype(float32), "F").crop((1, 0, 6, 5))
+/// .resize((8, 3), Image.BILINEAR)` per channel, printed to 4 decimals. Input is the 7x5
+/// `pattern()`; the 5x5 crop is downscaled to 3 rows and upscaled to 8 columns at once.
+#[rustfmt::skip]
+const PIL_7X5_TO_3X8: [f32; 72] = [
+    165.2857, 171.5982, 178.3750, 164.9821, 162.7946, 171.8125, 160.6607, 151.2857,
+    128.7778, 133.3472, 138.1320, 127.2292, 125.0417, 131.5695, 122.4097, 114.7778,
+    88.2857, 94.5982, 101.3750, 87.9821, 85.7946, 94.8125, 83.6607, 74.2857,
+    94.7143, 85.3393, 74.1875, 83.2054, 81.0179, 67.6250, 134.9107, 188.2857,
+    110.0000, 138.9722, 171.6458, 125.8819, 123.6944, 165.0833, 159.4097, 151.7778,
+    125.2857, 131.5982, 138.3750, 124.9821, 122.7946, 131.8125, 120.6607, 111.2857,
+    131.7143, 122.3393, 111.1875, 120.2054, 118.0179, 104.6250, 111.4018, 117.7143,
+    147.0000, 114.9653, 77.9167, 119.3056, 117.1181, 71.3542, 104.0278, 133.0000,
+    162.2857, 168.5982, 175.3750, 161.9821, 159.7946, 168.8125, 157.6607, 148.2857,
+];
+
+#[test]
+fn resize_matches_pil_bilinear_reference_for_mixed_up_and_down_scaling() {
+    let img = match DecodedImage::from_rgb8(7, 5, ImageFormatName::Png, pattern(7, 5)) {
+        Ok(i) => i,
+        Err(e) => panic!("{e}"),
+    };
+    let t = pre(&img, 3, 8, Normalization::ZeroOne);
+    let got: Vec<f32> = t.iter().map(|v| v * 255.0).collect();
+    assert_close(&got, &PIL_7X5_TO_3X8, 1e-3, "PIL reference");
+}
+
 #[test]
 fn centre_crop_of_wide_and_tall_images_takes_the_middle_square() {
     // 6x2: columns 2 and 3 are the centre square; the rest is 255.
