@@ -1022,7 +1022,7 @@ fn downscale_4x4_to_2x2_is_antialiased_triangle() {
 /// .resize((8, 3), Image.BILINEAR)` per channel, printed to 4 decimals. Input is the 7x5
 /// `pattern()`; the 5x5 crop is downscaled to 3 rows and upscaled to 8 columns at once.
 #[rustfmt::skip]
-const PIL_7X5_TO_3X8: [f32; 72] = [
+const PIL_7X5_TO_3X8: [f64; 72] = [
     165.2857, 171.5982, 178.3750, 164.9821, 162.7946, 171.8125, 160.6607, 151.2857,
     128.7778, 133.3472, 138.1320, 127.2292, 125.0417, 131.5695, 122.4097, 114.7778,
     88.2857, 94.5982, 101.3750, 87.9821, 85.7946, 94.8125, 83.6607, 74.2857,
@@ -1042,7 +1042,8 @@ fn resize_matches_pil_bilinear_reference_for_mixed_up_and_down_scaling() {
     };
     let t = pre(&img, 3, 8, Normalization::ZeroOne);
     let got: Vec<f32> = t.iter().map(|v| v * 255.0).collect();
-    assert_close(&got, &PIL_7X5_TO_3X8, 1e-3, "PIL reference");
+    let want: Vec<f32> = PIL_7X5_TO_3X8.iter().map(|&v| v as f32).collect();
+    assert_close(&got, &want, 1e-3, "PIL reference");
 }
 
 #[test]
