@@ -126,11 +126,16 @@ impl fmt::Display for Error {
             Error::Image(e) => write!(f, "{e}"),
             Error::WeightMismatch { arch, problems } => {
                 write!(f, "weights do not match {arch}: {} problem(s): ", problems.len())?;
-                for (i, p) in problems.iter().enumerate() {
+                // Long lists stay readable on one line; the error value keeps them all.
+                const SHOWN: usize = 12;
+                for (i, p) in problems.iter().take(SHOWN).enumerate() {
                     if i > 0 {
                         write!(f, "; ")?;
                     }
                     write!(f, "{p}")?;
+                }
+                if problems.len() > SHOWN {
+                    write!(f, "; and {} more", problems.len() - SHOWN)?;
                 }
                 Ok(())
             }
