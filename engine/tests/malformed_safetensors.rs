@@ -10,7 +10,9 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::{Duration, Instant};
 
 use proptest::prelude::*;
-use stairnet_engine::weight_file::{DType, Limits, RawTensor, WeightFile, WeightFileError as E};
+use stairnet_engine::weight_file::{
+    DType, Limits, RawTensor, WeightFile, WeightFileError as E, MAX_METADATA_ENTRIES,
+};
 
 type R = Result<WeightFile, E>;
 
@@ -84,6 +86,12 @@ fn f32_bytes(values: &[f32]) -> Vec<u8> {
 fn many_empty_tensors(n: usize) -> String {
     let entries: Vec<String> = (0..n).map(|i| t(&format!("t{i}"), "F32", "[0]", "[0,0]")).collect();
     obj(&entries)
+}
+
+/// A `__metadata__` object with `n` entries.
+fn many_metadata_entries(n: usize) -> String {
+    let entries: Vec<String> = (0..n).map(|i| format!(r#""k{i}":"""#)).collect();
+    format!(r#"{{"__metadata__":{{{}}}}}"#, entries.join(","))
 }
 
 /// A valid header of exactly `len` bytes (space-padded) for one F32 [1] tensor.
@@ -412,6 +420,9 @@ corpus! {
         file(r#"{"__metadata__":null}"#, b"") => E::InvalidMetadata { key, .. } if key == "__metadata__",
     metadata_with_repeated_key_is_invalid_metadata:
         file(r#"{"__metadata__":{"k":"a","k":"a"}}"#, b"") => E::InvalidMetadata { key, .. } if key == "k",
+    metadata_with_too_many_entries_is_invalid_metadata:
+        file(&many_metadata_entries(MAX_METADATA_ENTRIES + 1), b"")
+        => E::InvalidMetadata { key, reason } if key == "__metadata__" && reason.contains("more than"),
     metadata_object_twice_is_invalid_metadata:
         file(r#"{"__metadata__":{},"__metadata__":{}}"#, b"") => E::InvalidMetadata { .. },
 
@@ -547,6 +558,12 @@ fn header_padded_with_spaces_and_inner_whitespace_is_accepted() {
 fn header_above_custom_cap_loads_under_default_cap() {
     let input = file(&padded_header(MIB + 1), &[0; 4]);
     assert_eq!(load(&input).map(|w| w.len()).ok(), Some(1));
+}
+
+#[test]
+fn metadata_at_the_entry_cap_is_accepted() {
+    let wf = load(&file(&many_metadata_entries(MAX_METADATA_ENTRIES), b"")).expect("valid");
+    assert_eq!(wf.metadata().len(), MAX_METADATA_ENTRIES);
 }
 
 #[test]

@@ -128,7 +128,8 @@ pub enum WeightFileError {
         /// The configured cap.
         limit: usize,
     },
-    /// `__metadata__` is not an object of string → string, or a key repeats.
+    /// `__metadata__` is not an object of string → string, a key repeats, or it has more than
+    /// [`MAX_METADATA_ENTRIES`](super::MAX_METADATA_ENTRIES) entries.
     InvalidMetadata {
         /// The metadata key involved (`__metadata__` for the object itself).
         key: String,
@@ -197,6 +198,7 @@ impl fmt::Display for WeightFileError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         use WeightFileError as E;
         match self {
+            E::Io { path, kind, message } if path.is_empty() => write!(f, "I/O error: {message} ({kind:?})"),
             E::Io { path, kind, message } => write!(f, "I/O error on {}: {message} ({kind:?})", Shown(path)),
             E::HeaderTooSmall { file_len } => {
                 write!(f, "file is {file_len} bytes, shorter than the 8-byte safetensors header length")

@@ -11,7 +11,7 @@
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashSet};
 
-use super::{DType, Limits, WeightFileError};
+use super::{DType, Limits, WeightFileError, MAX_METADATA_ENTRIES};
 
 /// One tensor as declared in the header, checked against its shape and the data section.
 #[derive(Debug)]
@@ -451,6 +451,10 @@ impl<'a> Parser<'a> {
                 return Err(WeightFileError::InvalidMetadata { key, reason });
             }
             let value = p.string()?.into_owned();
+            if map.len() >= MAX_METADATA_ENTRIES {
+                let reason = format!("more than {MAX_METADATA_ENTRIES} entries");
+                return Err(WeightFileError::InvalidMetadata { key: "__metadata__".to_string(), reason });
+            }
             if map.contains_key(&key) {
                 return Err(WeightFileError::InvalidMetadata {
                     key,

@@ -125,6 +125,10 @@ impl fmt::Display for DType {
     }
 }
 
+/// Most `__metadata__` entries accepted in one file (bounds the memory a header can make us
+/// allocate; real files have a handful).
+pub const MAX_METADATA_ENTRIES: usize = 65_536;
+
 /// Caps applied while parsing (header bytes, file bytes, tensor count, rank, name length).
 #[derive(Clone, Debug)]
 pub struct Limits {
