@@ -39,6 +39,20 @@
 //!    `Image.resize(size, Image.BILINEAR)` on float images; when upscaling (or at identity size)
 //!    it is plain bilinear with `align_corners=False`, identical to `antialias=False`.
 //!
+//! # Strictness and limits, precisely
+//!
+//! * A PNG must contain a complete `IEND` chunk and a JPEG an `EOI` marker; a file cut
+//!   anywhere is [`ImageError::Decode`] (the decoders alone accept some cut files: `zune-jpeg`
+//!   fills a cut scan with grey). Bytes after `IEND` / `EOI` are ignored. An ASCII PNM
+//!   (`P1`..`P3`) cut right after a digit of its last sample cannot be told from a complete
+//!   file and is accepted.
+//! * [`ImageLimits`] bounds the header dimensions and the decoded output (decoder buffer plus
+//!   RGB8 copy), checked before decoding; [`read_image`] also refuses files larger than
+//!   `max_alloc_bytes`. Allocations internal to a decoder (JPEG component planes, PNG row
+//!   buffers) are bounded by the `image` crate's non-strict `max_alloc` only.
+//! * The preprocessing cost is linear in the crop area: about 60 ms for 4000 x 3000 → 224 x 224
+//!   on one core of the development machine (scalar, no SIMD).
+//!
 //! Very small and very thin images are accepted: 1 x 1 and 1 x 4096 crop to 1 x 1 and are then
 //! resized (a constant image).
 //!
