@@ -1309,3 +1309,42 @@ fn bad_input_corpus_summary_counts_every_case_and_all_give_the_expected_typed_er
     assert_eq!(total, 62 + png + jpeg + bmp + ppm);
     assert!(total > 1000, "corpus has only {total} cases");
 }
+
+#[test]
+fn display_of_every_error_variant_is_one_line_and_names_what_failed() {
+    let inner = ImageError::Decode { format: "PNG".into(), message: "CRC error\nin IDAT".into() };
+    let cases: Vec<(ImageError, &[&str])> = vec![
+        (
+            ImageError::Io { path: "/x/a.png".into(), message: "No such file".into() },
+            &["/x/a.png", "No such file"],
+        ),
+        (
+            ImageError::UnsupportedImageFormat { detected: Some("TIFF".into()) },
+            &["TIFF", "PNG, JPEG, BMP, PNM"],
+        ),
+        (ImageError::UnsupportedImageFormat { detected: None }, &["unrecognised"]),
+        (
+            ImageError::Decode { format: "JPEG".into(), message: "bad huffman".into() },
+            &["JPEG", "bad huffman"],
+        ),
+        (ImageError::EmptyImage { width: 0, height: 7 }, &["0x7"]),
+        (
+            ImageError::ImageTooLarge { width: 60000, height: 60000, limit: "max 8192x8192".into() },
+            &["60000x60000", "8192"],
+        ),
+        (ImageError::ImageTooLarge { width: 0, height: 0, limit: "file too big".into() }, &["file too big"]),
+        (ImageError::NonFiniteInput, &["NaN"]),
+        (ImageError::InvalidSize { reason: "output size 0x4".into() }, &["0x4"]),
+        (
+            ImageError::InFile { index: 3, path: "b.jpg".into(), source: Box::new(inner) },
+            &["3", "b.jpg", "PNG", "CRC error in IDAT"],
+        ),
+    ];
+    for (e, needles) in cases {
+        let msg = e.to_string();
+        assert!(!msg.contains('\n'), "{msg:?}");
+        for n in needles {
+            assert!(msg.contains(n), "{msg:?} lacks {n:?}");
+        }
+    }
+}
