@@ -26,7 +26,7 @@ impl BatchNorm {
     /// (PyTorch layout) with an optional bias; returns the new bias.
     pub fn fold_into(&self, weights: &mut [f32], bias: Option<&[f32]>) -> Vec<f32> {
         let cout = self.scale.len();
-        let per_out = if cout == 0 { 0 } else { weights.len() / cout };
+        let per_out = weights.len().checked_div(cout).unwrap_or(0);
         for (co, chunk) in weights.chunks_mut(per_out.max(1)).enumerate().take(cout) {
             let s = self.scale[co];
             for v in chunk {

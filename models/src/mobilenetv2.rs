@@ -76,11 +76,11 @@ struct Builder<'f> {
 
 impl Builder<'_> {
     /// Conv `name` + batch norm `bn` with kernel `k`, stride `s`, `groups = dw ? c : 1`.
+    #[allow(clippy::too_many_arguments)]
     fn conv_bn(
         &mut self,
         name: &str,
         bn: &str,
-        cout: Option<usize>,
         k: usize,
         s: usize,
         depthwise: bool,
@@ -89,13 +89,13 @@ impl Builder<'_> {
     ) {
         let cin = self.c;
         let expected =
-            if depthwise { [cin, Some(1), Some(k), Some(k)] } else { [cout, cin, Some(k), Some(k)] };
+            if depthwise { [cin, Some(1), Some(k), Some(k)] } else { [None, cin, Some(k), Some(k)] };
         let wname = format!("{name}.weight");
         let w = self.r.tensor(&wname, &expected);
         // When the weight is unusable, keep going with the width the file claims, so that
         // the rest of the file is still checked and every problem reported.
         let claimed = self.r.shape_of(&wname).filter(|s| s.len() == 4).map(|s| s[0]);
-        let co = w.as_ref().map(|(_, s)| s[0]).or(cout).or(if depthwise { cin } else { claimed });
+        let co = w.as_ref().map(|(_, s)| s[0]).or(if depthwise { cin } else { claimed });
         let bnorm = self.r.batch_norm(bn, co);
         match (w, bnorm, cin) {
             (Some((mut w, shape)), Some(bnorm), Some(cin)) => {
@@ -135,7 +135,7 @@ pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa) -> Result<
 
     // RGB input.
     let mut b = Builder { r, g: Graph::new(3), isa, x: Graph::INPUT, c: Some(3) };
-    b.conv_bn("conv_stem", "bn1", None, 3, 2, false, Activation::Relu6, None);
+    b.conv_bn("conv_stem", "bn1", 3, 2, false, Activation::Relu6, None);
 
     for (i, &(count, stride)) in STAGES.iter().enumerate() {
         for j in 0..count {
@@ -143,47 +143,11 @@ pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa) -> Result<
             let s = if j == 0 { stride } else { 1 };
             let (block_in, cin) = (b.x, b.c);
             if i == 0 {
-                b.conv_bn(
-                    &format!("{p}.conv_dw"),
-                    &format!("{p}.bn1"),
-                    None,
-                    3,
-                    s,
-                    true,
-                    Activation::Relu6,
-                    None,
-                );
-                b.conv_bn(
-                    &format!("{p}.conv_pw"),
-                    &format!("{p}.bn2"),
-                    None,
-                    1,
-                    1,
-                    false,
-                    Activation::None,
-                    None,
-                );
+                b.conv_bn(&format!("{p}.conv_dw"), &format!("{p}.bn1"), 3, s, true, Activation::Relu6, None);
+                b.conv_bn(&format!("{p}.conv_pw"), &format!("{p}.bn2"), 1, 1, false, Activation::None, None);
             } else {
-                b.conv_bn(
-                    &format!("{p}.conv_pw"),
-                    &format!("{p}.bn1"),
-                    None,
-                    1,
-                    1,
-                    false,
-                    Activation::Relu6,
-                    None,
-                );
-                b.conv_bn(
-                    &format!("{p}.conv_dw"),
-                    &format!("{p}.bn2"),
-                    None,
-                    3,
-                    s,
-                    true,
-                    Activation::Relu6,
-                    None,
-                );
+                b.conv_bn(&format!("{p}.conv_pw"), &format!("{p}.bn1"), 1, 1, false, Activation::Relu6, None);
+                b.conv_bn(&format!("{p}.conv_dw"), &format!("{p}.bn2"), 3, s, true, Activation::Relu6, None);
                 // The residual rule needs the projection's width before building it.
                 let cout =
                     file.get(&rename(&format!("{p}.conv_pwl.weight"))).and_then(|t| t.shape.first().copied());
@@ -191,7 +155,6 @@ pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa) -> Result<
                 b.conv_bn(
                     &format!("{p}.conv_pwl"),
                     &format!("{p}.bn3"),
-                    None,
                     1,
                     1,
                     false,
@@ -201,7 +164,7 @@ pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa) -> Result<
             }
         }
     }
-    b.conv_bn("conv_head", "bn2", None, 1, 1, false, Activation::Relu6, None);
+    b.conv_bn("conv_head", "bn2", 1, 1, false, Activation::Relu6, None);
     let features = b.c;
     let pooled = b.g.push("global_pool", Op::GlobalAvgPool, vec![b.x]);
     let w = b.r.tensor("classifier.weight", &[None, features]);
@@ -235,33 +198,6 @@ pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa) -> Result<
         bn_eps,
     };
     Ok(Model::new(b.g, info, isa))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::torchvision_name;
-
-    #[test]
-    fn torchvision_alias_table_matches_appendix_a() {
-        let cases = [
-            ("conv_stem.weight", "features.0.0.weight"),
-            ("bn1.running_var", "features.0.1.running_var"),
-            ("blocks.0.0.conv_dw.weight", "features.1.conv.0.0.weight"),
-            ("blocks.0.0.bn1.bias", "features.1.conv.0.1.bias"),
-            ("blocks.0.0.conv_pw.weight", "features.1.conv.1.weight"),
-            ("blocks.0.0.bn2.weight", "features.1.conv.2.weight"),
-            ("blocks.1.0.conv_pw.weight", "features.2.conv.0.0.weight"),
-            ("blocks.1.1.bn3.running_mean", "features.3.conv.3.running_mean"),
-            ("blocks.3.3.conv_dw.weight", "features.10.conv.1.0.weight"),
-            ("blocks.6.0.conv_pwl.weight", "features.17.conv.2.weight"),
-            ("conv_head.weight", "features.18.0.weight"),
-            ("bn2.bias", "features.18.1.bias"),
-            ("classifier.weight", "classifier.1.weight"),
-        ];
-        for (timm, tv) in cases {
-            assert_eq!(torchvision_name(timm), tv, "{timm}");
-        }
-    }
 }
 
 /// Tensor names and shapes of timm `mobilenetv2_100` with `classes` outputs, in state_dict
@@ -303,4 +239,31 @@ pub fn timm_state_dict_shapes(classes: usize) -> Vec<(String, Vec<usize>)> {
     v.push(("classifier.weight".into(), vec![classes, 1280]));
     v.push(("classifier.bias".into(), vec![classes]));
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::torchvision_name;
+
+    #[test]
+    fn torchvision_alias_table_matches_appendix_a() {
+        let cases = [
+            ("conv_stem.weight", "features.0.0.weight"),
+            ("bn1.running_var", "features.0.1.running_var"),
+            ("blocks.0.0.conv_dw.weight", "features.1.conv.0.0.weight"),
+            ("blocks.0.0.bn1.bias", "features.1.conv.0.1.bias"),
+            ("blocks.0.0.conv_pw.weight", "features.1.conv.1.weight"),
+            ("blocks.0.0.bn2.weight", "features.1.conv.2.weight"),
+            ("blocks.1.0.conv_pw.weight", "features.2.conv.0.0.weight"),
+            ("blocks.1.1.bn3.running_mean", "features.3.conv.3.running_mean"),
+            ("blocks.3.3.conv_dw.weight", "features.10.conv.1.0.weight"),
+            ("blocks.6.0.conv_pwl.weight", "features.17.conv.2.weight"),
+            ("conv_head.weight", "features.18.0.weight"),
+            ("bn2.bias", "features.18.1.bias"),
+            ("classifier.weight", "classifier.1.weight"),
+        ];
+        for (timm, tv) in cases {
+            assert_eq!(torchvision_name(timm), tv, "{timm}");
+        }
+    }
 }

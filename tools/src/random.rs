@@ -36,9 +36,8 @@ pub fn random_weights(arch: &str, seed: u64) -> Result<WeightFile, CliError> {
         let vals: Vec<f32> = (0..n)
             .map(|_| {
                 let u = rng.next_f32();
-                if name.ends_with("running_var") {
-                    0.5 + u
-                } else if name.ends_with("bn1.weight") || name.contains(".bn") && name.ends_with(".weight") {
+                let bn_scale = name.contains("bn") && name.ends_with(".weight");
+                if name.ends_with("running_var") || bn_scale {
                     0.5 + u
                 } else if name.ends_with("running_mean") || name.ends_with(".bias") {
                     (u - 0.5) * 0.2
