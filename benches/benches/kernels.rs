@@ -3,8 +3,10 @@
 //! (criterion's "elem/s" is MAC/s; GFLOP/s = 2 x Gelem/s).
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use stairnet_ops::f32::dwconv::{self, DwShape, PackedDw};
 use stairnet_ops::f32::gemm::{self, Epilogue, PackedB};
-use stairnet_ops::Activation;
+use stairnet_ops::pad::conv_out_len;
+use stairnet_ops::{Activation, Pad4};
 use std::time::Duration;
 
 /// Deterministic filler in [-1, 1).
@@ -75,5 +77,50 @@ fn bench_gemm(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_gemm);
+/// MobileNetV2 depthwise layers `(input h = w, channels, kernel, stride)`, plus one 5x5.
+const DW_SHAPES: &[(usize, usize, usize, usize)] = &[
+    (112, 32, 3, 1),
+    (112, 96, 3, 2),
+    (56, 144, 3, 1),
+    (56, 144, 3, 2),
+    (28, 192, 3, 1),
+    (28, 192, 3, 2),
+    (14, 384, 3, 1),
+    (14, 576, 3, 1),
+    (14, 576, 3, 2),
+    (7, 960, 3, 1),
+    (28, 120, 5, 1),
+];
+
+/// The depthwise shape PyTorch's MobileNetV2 uses (`k / 2` padding on every side).
+pub fn dw_shape(h: usize, c: usize, k: usize, stride: usize) -> DwShape {
+    let pad = Pad4::same(k / 2);
+    let oh = conv_out_len(h, k, stride, pad.top, pad.bottom).unwrap();
+    DwShape { h, w: h, c, kh: k, kw: k, sh: stride, sw: stride, pad, oh, ow: oh }
+}
+
+fn bench_dwconv(c: &mut Criterion) {
+    let mut g = c.benchmark_group("dwconv");
+    g.measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300)).sample_size(20);
+    for &(h, ch, k, stride) in DW_SHAPES {
+        let s = dw_shape(h, ch, k, stride);
+        let input = values(h * h * ch, 1);
+        let w = values(ch * k * k, 2);
+        let bias = values(ch, 3);
+        let mut out = vec![0.0f32; s.oh * s.ow * ch];
+        g.throughput(Throughput::Elements((s.oh * s.ow * ch * k * k) as u64));
+        for v in dwconv::VARIANTS {
+            let Some(pw) = PackedDw::pack_variant(v, ch, k, k, &w) else { continue };
+            let id = BenchmarkId::new(label(v.name, v.isa), format!("h{h}_c{ch}_k{k}_s{stride}"));
+            g.bench_function(id, |bch| {
+                bch.iter(|| {
+                    dwconv::dwconv(&s, black_box(&input), &pw, &bias, Activation::Relu6, &mut out, 0..s.oh)
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_gemm, bench_dwconv);
 criterion_main!(benches);

@@ -1,8 +1,12 @@
 //! Reference depthwise convolution: plain loops.
 
-use super::{DwShape, PackedDw};
-use crate::Activation;
+use super::{DwShape, DwVariant, PackedDw};
+use crate::{Activation, Isa};
 use std::ops::Range;
+
+/// The reference: one channel at a time, `acc += x * w` (unfused) over taps in order.
+pub(super) const VARIANT: DwVariant =
+    DwVariant { name: "f32_dwconv_c1_scalar", isa: Isa::Scalar, lanes: 1, run: dwconv };
 
 /// Reference; see [`super::dwconv`].
 pub fn dwconv(

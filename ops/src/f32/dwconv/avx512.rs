@@ -1,0 +1,192 @@
+//! AVX-512F depthwise convolution: 16 channels per zmm, taps of one channel group held in
+//! registers across an output row, masked loads/stores for the channel tail.
+//!
+//! Why it wins: per tap and 16 channels the interior loop issues one (masked) input load and one
+//! FMA, with the weights already in registers. Indicative figures (Intel(R) Xeon(R) Processor,
+//! model 167, best of 15 runs on a shared 2-core VM) are in the docs of [`VARIANT`].
+
+use super::{interior_x, DwShape, DwVariant, PackedDw};
+use crate::{Activation, Isa};
+use std::ops::Range;
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+
+const L: usize = 16;
+/// Largest compile-time tap count kept in registers.
+const MAX_TAPS: usize = 25;
+
+/// `f32_dwconv_c16_avx512`.
+///
+/// Indicative (Intel(R) Xeon(R) Processor, model 167, best of 15 runs, shared 2-core VM):
+/// 41-43 GFLOP/s on 3x3 s1 layers that fit L2 (28x28x192: 63 us, 14x14x576: 50 us), 57 GFLOP/s
+/// on 5x5 s1, 19-30 GFLOP/s on 3x3 s2 and on 112x112 layers, which stream from L3/DRAM (4.8 MB
+/// in for 112x112x96). 1.2-1.5x the AVX2 kernel, ~7x `wide`, ~40x scalar. Blocking 4 output
+/// pixels on interior columns (independent FMA chains, shared column loads) took 14x14x384 from
+/// 48 to 33 us.
+pub(super) const VARIANT: DwVariant =
+    DwVariant { name: "f32_dwconv_c16_avx512", isa: Isa::Avx512, lanes: L, run };
+
+/// # Safety
+/// See [`super::DwFn`]; the CPU supports AVX-512F.
+unsafe fn run(
+    s: &DwShape,
+    input: &[f32],
+    w: &PackedDw,
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+    rows: Range<usize>,
+) {
+    // SAFETY: forwarded preconditions; each arm's constants equal the shape's kh, kw, sw
+    // (0 means "read it from the shape at run time").
+    unsafe {
+        match (s.kh, s.kw, s.sw) {
+            (3, 3, 1) => body::<3, 3, 1>(s, input, w, bias, act, out, rows),
+            (3, 3, 2) => body::<3, 3, 2>(s, input, w, bias, act, out, rows),
+            (5, 5, 1) => body::<5, 5, 1>(s, input, w, bias, act, out, rows),
+            (5, 5, 2) => body::<5, 5, 2>(s, input, w, bias, act, out, rows),
+            _ => body::<0, 0, 0>(s, input, w, bias, act, out, rows),
+        }
+    }
+}
+
+/// Output pixels computed together on interior columns (independent FMA chains, shared loads).
+const PX: usize = 4;
+/// Room for the `(PX - 1) * SW + KW` input columns one block reads per kernel row.
+const MAX_COLS: usize = 16;
+
+/// Masked load of the channel lanes of one pixel.
+///
+/// # Safety
+/// `p` is valid for the lanes set in `mask`; the CPU supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn ld(mask: u16, p: *const f32) -> __m512 {
+    // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
+    unsafe { _mm512_maskz_loadu_ps(mask, p) }
+}
+
+/// `min(hi, max(lo, acc + bias))` stored to the lanes of `mask` at `p`.
+///
+/// # Safety
+/// `p` is valid for writing the lanes set in `mask`; the CPU supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn finish(p: *mut f32, mask: u16, acc: __m512, bias: __m512, lo: __m512, hi: __m512) {
+    // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
+    let y = _mm512_min_ps(hi, _mm512_max_ps(lo, _mm512_add_ps(acc, bias)));
+    // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
+    unsafe { _mm512_mask_storeu_ps(p, mask, y) }
+}
+
+/// The kernel body, monomorphised for `KH x KW` taps at horizontal stride `SW`
+/// (`0` = generic: taken from `s`, weights read from memory per tap).
+///
+/// Interior columns are computed `PX` pixels at a time; kernel rows outside the image are
+/// skipped per row, kernel columns outside it per tap (border columns only). Every pixel is the
+/// same FMA chain over its in-bounds taps in `(ky, kx)` order, whichever path computes it.
+///
+/// # Safety
+/// See [`super::DwFn`]; the CPU supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
+    s: &DwShape,
+    input: &[f32],
+    w: &PackedDw,
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+    rows: Range<usize>,
+) {
+    let fixed = KH != 0;
+    let (kh, kw, sw) = if fixed { (KH, KW, SW) } else { (s.kh, s.kw, s.sw) };
+    let (c, taps) = (s.c, kh * kw);
+    let (ox_lo, ox_hi) = interior_x(s);
+    let (lo, hi) = act.bounds();
+    let (lo, hi) = (_mm512_set1_ps(lo), _mm512_set1_ps(hi));
+    let (ip, wp, bp, op) = (input.as_ptr(), w.data.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+    for (ri, oy) in rows.enumerate() {
+        let iy0 = (oy * s.sh) as isize - s.pad.top as isize;
+        // Kernel rows inside the image: ky0..ky1.
+        let ky0 = (-iy0).clamp(0, kh as isize) as usize;
+        let ky1 = (s.h as isize - iy0).clamp(ky0 as isize, kh as isize) as usize;
+        for ch in (0..c).step_by(L) {
+            let mask: u16 = ((1u32 << (c - ch).min(L)) - 1) as u16;
+            // SAFETY (whole group): weights hold ceil(c / 16) * taps * 16 values (checked by the
+            // caller); bias has c values and the mask limits lanes to ch..c; input rows are
+            // read only for ky in ky0..ky1 (inside the image) and input columns only for ox in
+            // the interior range (all taps inside by construction of interior_x) or after a
+            // per-tap check; outputs are pixels of the requested rows, lanes limited by mask.
+            unsafe {
+                let gw = wp.add(ch * taps);
+                let mut wv = [_mm512_setzero_ps(); MAX_TAPS];
+                if fixed {
+                    for (t, x) in wv.iter_mut().enumerate().take(taps) {
+                        *x = _mm512_loadu_ps(gw.add(t * L));
+                    }
+                }
+                let bv = ld(mask, bp.add(ch));
+                let mut ox = 0;
+                while ox < s.ow {
+                    let ix0 = (ox * sw) as isize - s.pad.left as isize;
+                    if fixed && ox >= ox_lo && ox + PX <= ox_hi {
+                        let mut acc = [_mm512_setzero_ps(); PX];
+                        for ky in 0..KH {
+                            if ky < ky0 || ky >= ky1 {
+                                continue;
+                            }
+                            let rp = ip.add((((iy0 + ky as isize) as usize) * s.w + ix0 as usize) * c + ch);
+                            let mut xs = [_mm512_setzero_ps(); MAX_COLS];
+                            for (q, x) in xs.iter_mut().enumerate().take((PX - 1) * SW + KW) {
+                                *x = ld(mask, rp.add(q * c));
+                            }
+                            for kx in 0..KW {
+                                for (j, a) in acc.iter_mut().enumerate() {
+                                    *a = _mm512_fmadd_ps(xs[j * SW + kx], wv[ky * KW + kx], *a);
+                                }
+                            }
+                        }
+                        for (j, a) in acc.iter().enumerate() {
+                            finish(op.add((ri * s.ow + ox + j) * c + ch), mask, *a, bv, lo, hi);
+                        }
+                        ox += PX;
+                        continue;
+                    }
+                    let mut acc = _mm512_setzero_ps();
+                    for ky in ky0..ky1 {
+                        let iy = (iy0 + ky as isize) as usize;
+                        for kx in 0..kw {
+                            let ix = ix0 + kx as isize;
+                            if ix < 0 || ix >= s.w as isize {
+                                continue;
+                            }
+                            let x = ld(mask, ip.add((iy * s.w + ix as usize) * c + ch));
+                            let t = ky * kw + kx;
+                            let wt = if fixed { wv[t] } else { _mm512_loadu_ps(gw.add(t * L)) };
+                            acc = _mm512_fmadd_ps(x, wt, acc);
+                        }
+                    }
+                    finish(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi);
+                    ox += 1;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
+    _: &DwShape,
+    _: &[f32],
+    _: &PackedDw,
+    _: &[f32],
+    _: Activation,
+    _: &mut [f32],
+    _: Range<usize>,
+) {
+    unreachable!("AVX-512 is never detected off x86-64")
+}

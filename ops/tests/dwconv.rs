@@ -1,0 +1,189 @@
+//! Every depthwise variant against the scalar reference, on shapes drawn around the channel
+//! groups, all padding edges, both strides and row ranges that start mid-image.
+
+mod common;
+
+use common::{assert_detection_matches_cpu, assert_ran_all_supported, close, tolerance, Rng};
+use proptest::prelude::*;
+use stairnet_ops::f32::dwconv::{dwconv, scalar, DwShape, PackedDw, VARIANTS};
+use stairnet_ops::pad::conv_out_len;
+use stairnet_ops::{Activation, Isa, Pad4};
+
+#[derive(Clone, Debug)]
+struct Case {
+    s: DwShape,
+    /// Requested output rows (`start..end` within `0..oh`).
+    rows: (usize, usize),
+    act: Activation,
+    seed: u64,
+}
+
+fn check(c: &Case) -> Result<Vec<&'static str>, String> {
+    let s = &c.s;
+    let mut rng = Rng::new(c.seed);
+    let input = rng.values(s.h * s.w * s.c);
+    let wt = rng.values(s.c * s.kh * s.kw);
+    let bias = rng.values(s.c);
+    let rows = c.rows.0..c.rows.1;
+    let len = rows.len() * s.ow * s.c;
+    let reference = PackedDw::pack(Isa::Scalar, s.c, s.kh, s.kw, &wt);
+    let mut want = vec![f32::NAN; len];
+    scalar::dwconv(s, &input, &reference, &bias, c.act, &mut want, rows.clone());
+    let mut ran = Vec::new();
+    for v in VARIANTS {
+        let Some(pw) = PackedDw::pack_variant(v, s.c, s.kh, s.kw, &wt) else { continue };
+        ran.push(v.name);
+        let mut got = vec![f32::NAN; len + 7];
+        dwconv(s, &input, &pw, &bias, c.act, &mut got, rows.clone());
+        if got[len..].iter().any(|x| !x.is_nan()) {
+            return Err(format!("{}: wrote past the requested rows in {c:?}", v.name));
+        }
+        for (ri, oy) in rows.clone().enumerate() {
+            for ox in 0..s.ow {
+                for ch in 0..s.c {
+                    // Sum of |x * w| over the in-bounds taps, plus |bias|.
+                    let mut abs = bias[ch].abs() as f64;
+                    let mut terms = 0;
+                    for ky in 0..s.kh {
+                        for kx in 0..s.kw {
+                            let iy = (oy * s.sh + ky) as isize - s.pad.top as isize;
+                            let ix = (ox * s.sw + kx) as isize - s.pad.left as isize;
+                            if iy >= 0 && ix >= 0 && (iy as usize) < s.h && (ix as usize) < s.w {
+                                let x = input[(iy as usize * s.w + ix as usize) * s.c + ch];
+                                abs += (x * wt[ch * s.kh * s.kw + ky * s.kw + kx]).abs() as f64;
+                                terms += 1;
+                            }
+                        }
+                    }
+                    let i = (ri * s.ow + ox) * s.c + ch;
+                    let tol = tolerance(terms, abs);
+                    if !close(got[i], want[i], tol) {
+                        return Err(format!(
+                            "{}: (oy {oy}, ox {ox}, ch {ch}) got {} want {} tol {tol} in {c:?}",
+                            v.name, got[i], want[i]
+                        ));
+                    }
+                }
+            }
+        }
+        // Any split of the rows must give the same bits as one call.
+        let mut chunked = vec![f32::NAN; len];
+        let mut r0 = rows.start;
+        while r0 < rows.end {
+            let r1 = r0 + 1 + rng.below(rows.end - r0);
+            let at = (r0 - rows.start) * s.ow * s.c;
+            dwconv(s, &input, &pw, &bias, c.act, &mut chunked[at..], r0..r1);
+            r0 = r1;
+        }
+        if got[..len].iter().zip(&chunked).any(|(x, y)| x.to_bits() != y.to_bits()) {
+            return Err(format!("{}: row chunking changed the result of {c:?}", v.name));
+        }
+    }
+    Ok(ran)
+}
+
+fn channels() -> impl Strategy<Value = usize> {
+    prop_oneof![
+        Just(1usize),
+        Just(7),
+        Just(8),
+        Just(9),
+        Just(15),
+        Just(16),
+        Just(17),
+        Just(31),
+        Just(32),
+        Just(33),
+        Just(37),
+        1usize..50,
+        Just(960)
+    ]
+}
+
+fn kernel() -> impl Strategy<Value = (usize, usize)> {
+    prop_oneof![4 => Just((3usize, 3usize)), 2 => Just((5, 5)), 1 => Just((1, 1)), 1 => Just((3, 1)), 1 => Just((2, 4)), 1 => Just((7, 7))]
+}
+
+fn case() -> impl Strategy<Value = Case> {
+    (
+        channels(),
+        1usize..14,
+        1usize..14,
+        kernel(),
+        1usize..3,
+        1usize..3,
+        (0usize..4, 0usize..4, 0usize..4, 0usize..4),
+    )
+        .prop_filter_map(
+            "padded input smaller than the kernel",
+            |(c, h, w, (kh, kw), sh, sw, (t, b, l, r))| {
+                let pad = Pad4 {
+                    top: t.min(kh - 1),
+                    bottom: b.min(kh - 1),
+                    left: l.min(kw - 1),
+                    right: r.min(kw - 1),
+                };
+                let oh = conv_out_len(h, kh, sh, pad.top, pad.bottom)?;
+                let ow = conv_out_len(w, kw, sw, pad.left, pad.right)?;
+                // 960 channels only on small images, to keep the scalar reference quick.
+                if c == 960 && h * w > 49 {
+                    return None;
+                }
+                Some(DwShape { h, w, c, kh, kw, sh, sw, pad, oh, ow })
+            },
+        )
+        .prop_flat_map(|s| {
+            let oh = s.oh;
+            (Just(s), (0..oh).prop_flat_map(move |r0| (Just(r0), r0 + 1..=oh)), act(), any::<u64>())
+        })
+        .prop_map(|(s, rows, act, seed)| Case { s, rows, act, seed })
+}
+
+fn act() -> impl Strategy<Value = Activation> {
+    prop_oneof![Just(Activation::None), Just(Activation::Relu), Just(Activation::Relu6)]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 160, ..ProptestConfig::default() })]
+
+    #[test]
+    fn dwconv_variants_match_reference(c in case()) {
+        let ran = check(&c).map_err(TestCaseError::fail)?;
+        let want: Vec<&str> = VARIANTS.iter().filter(|v| v.is_supported()).map(|v| v.name).collect();
+        prop_assert_eq!(ran, want);
+    }
+}
+
+fn shape(h: usize, w: usize, c: usize, k: usize, stride: usize, pad: Pad4) -> DwShape {
+    let oh = conv_out_len(h, k, stride, pad.top, pad.bottom).unwrap();
+    let ow = conv_out_len(w, k, stride, pad.left, pad.right).unwrap();
+    DwShape { h, w, c, kh: k, kw: k, sh: stride, sw: stride, pad, oh, ow }
+}
+
+#[test]
+fn dwconv_all_supported_variants_exercised() {
+    assert_detection_matches_cpu();
+    let c = Case { s: shape(9, 7, 17, 3, 2, Pad4::same(1)), rows: (1, 5), act: Activation::Relu6, seed: 5 };
+    let ran = check(&c).unwrap();
+    eprintln!("dwconv variants exercised on this host ({:?}): {ran:?}", Isa::detect());
+    let all: Vec<_> = VARIANTS.iter().map(|v| (v.name, v.isa)).collect();
+    assert_ran_all_supported(&ran, &all);
+}
+
+#[test]
+fn dwconv_mobilenet_like_shapes() {
+    let tf = Pad4 { top: 0, bottom: 1, left: 0, right: 1 };
+    for (h, c, k, stride, pad) in [
+        (28, 32, 3, 1, Pad4::same(1)),
+        (28, 96, 3, 2, Pad4::same(1)),
+        (14, 144, 3, 2, tf),
+        (7, 960, 3, 1, Pad4::same(1)),
+        (1, 960, 3, 1, Pad4::same(1)),
+        (15, 40, 5, 2, Pad4::same(2)),
+        (15, 40, 5, 1, Pad4 { top: 1, bottom: 3, left: 2, right: 0 }),
+    ] {
+        let s = shape(h, h, c, k, stride, pad);
+        let c = Case { s, rows: (s.oh / 3, s.oh), act: Activation::Relu6, seed: h as u64 };
+        check(&c).unwrap();
+    }
+}
