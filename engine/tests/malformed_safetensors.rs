@@ -770,6 +770,21 @@ fn read_from_disk_matches_from_bytes_and_checks_size_first() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Item 35: the file is read into owned memory, so replacing or truncating it afterwards
+/// cannot affect a loaded `WeightFile`.
+#[test]
+fn loaded_file_is_unaffected_by_later_changes_to_the_file() {
+    let dir = scratch_dir("owned");
+    let path = dir.join("w.safetensors");
+    std::fs::write(&path, valid_small()).unwrap();
+    let wf = WeightFile::read(&path).unwrap();
+    std::fs::write(&path, b"garbage").unwrap();
+    assert_eq!(wf.get("conv.weight").unwrap().to_f32().unwrap(), [1.0, -2.0, 0.5, 4.0]);
+    std::fs::remove_file(&path).unwrap();
+    assert_eq!(wf.get("q").unwrap().to_i8().unwrap(), [1, -1, -128]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn read_missing_file_or_directory_is_io_error() {
     let dir = scratch_dir("missing");

@@ -229,7 +229,7 @@ impl fmt::Display for WeightFileError {
                 write!(f, "tensors end at data byte {expected_end} but the data section is {data_len} bytes")
             }
             E::ValidationOverflow { tensor } => {
-                write!(f, "tensor {}: element count or byte size overflows", Shown(tensor))
+                write!(f, "tensor {}: shape too large (element count or byte size overflows)", Shown(tensor))
             }
             E::TensorInvalidInfo { tensor, expected_bytes, found_bytes } => write!(
                 f,
@@ -256,7 +256,7 @@ impl fmt::Display for WeightFileError {
                 write!(f, "tensor {}: expected dtype {expected}, found {}", Shown(tensor), found.name())
             }
             E::NonFiniteWeight { tensor, index, value } => {
-                write!(f, "tensor {}: element {index} is {value}", Shown(tensor))
+                write!(f, "tensor {}: element {index} is {value}, weights must be finite", Shown(tensor))
             }
             E::TensorNotFound { tensor } => write!(f, "tensor {} not found", Shown(tensor)),
             E::ShapeMismatch { tensor, expected, found } => {

@@ -367,12 +367,26 @@ impl<'a> Parser<'a> {
     }
 
     /// An array of integers, passing each with its index to `each`; returns the count.
-    fn uint_array<F>(&mut self, what: &str, mut each: F) -> Result<usize, WeightFileError>
+    /// Errors name `tensor` and the field `what`.
+    fn uint_array<F>(&mut self, tensor: &str, what: &str, each: F) -> Result<usize, WeightFileError>
+    where
+        F: FnMut(usize, u64),
+    {
+        self.uint_array_inner(each).map_err(|e| match e {
+            WeightFileError::InvalidHeader { position, reason } => WeightFileError::InvalidHeader {
+                position,
+                reason: format!("tensor {tensor:?}: {what}: {reason}"),
+            },
+            other => other,
+        })
+    }
+
+    fn uint_array_inner<F>(&mut self, mut each: F) -> Result<usize, WeightFileError>
     where
         F: FnMut(usize, u64),
     {
         if self.peek() != Some(b'[') {
-            return Err(self.err(format!("{what} must be an array, found {}", kind(self.peek()))));
+            return Err(self.err(format!("must be an array, found {}", kind(self.peek()))));
         }
         self.pos += 1;
         let mut count = 0usize;
@@ -509,7 +523,7 @@ impl<'a> Parser<'a> {
                 "shape" => {
                     let mut dims = Vec::new();
                     let mut too_big = false;
-                    let rank = p.uint_array("shape", |i, d| {
+                    let rank = p.uint_array(&name, "shape", |i, d| {
                         if i < limits.max_rank {
                             match usize::try_from(d) {
                                 Ok(d) => dims.push(d),
@@ -532,7 +546,7 @@ impl<'a> Parser<'a> {
                 _ => {
                     let at = p.pos;
                     let mut pair = [0u64; 2];
-                    let count = p.uint_array("data_offsets", |i, v| {
+                    let count = p.uint_array(&name, "data_offsets", |i, v| {
                         if let Some(slot) = pair.get_mut(i) {
                             *slot = v;
                         }
@@ -540,7 +554,7 @@ impl<'a> Parser<'a> {
                     if count != 2 {
                         return Err(WeightFileError::header(
                             at,
-                            format!("tensor {name:?}: data_offsets must have 2 entries, found {count}"),
+                            format!("tensor {name:?}: data_offsets: must have 2 entries, found {count}"),
                         ));
                     }
                     offsets = Some((pair[0], pair[1]));
