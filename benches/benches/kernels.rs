@@ -3,8 +3,10 @@
 //! (criterion's "elem/s" is MAC/s; GFLOP/s = 2 x Gelem/s).
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use stairnet_ops::f32::conv::{self, ConvShape, PackedConv};
 use stairnet_ops::f32::dwconv::{self, DwShape, PackedDw};
 use stairnet_ops::f32::gemm::{self, Epilogue, PackedB};
+use stairnet_ops::f32::pool;
 use stairnet_ops::pad::conv_out_len;
 use stairnet_ops::{Activation, Pad4};
 use std::time::Duration;
@@ -122,5 +124,57 @@ fn bench_dwconv(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_gemm, bench_dwconv);
+fn bench_conv(c: &mut Criterion) {
+    let mut g = c.benchmark_group("conv");
+    g.measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300)).sample_size(20);
+    // The MobileNetV2 stem: 224x224x3 -> 112x112x32, 3x3 stride 2, PyTorch padding.
+    let pad = Pad4::same(1);
+    let s = ConvShape {
+        h: 224,
+        w: 224,
+        cin: 3,
+        cout: 32,
+        groups: 1,
+        kh: 3,
+        kw: 3,
+        sh: 2,
+        sw: 2,
+        pad,
+        oh: 112,
+        ow: 112,
+    };
+    let input = values(224 * 224 * 3, 1);
+    let w = values(32 * 27, 2);
+    let bias = values(32, 3);
+    let mut out = vec![0.0f32; 112 * 112 * 32];
+    g.throughput(Throughput::Elements((112 * 112 * 32 * 27) as u64));
+    for v in conv::VARIANTS {
+        let Some(pw) = PackedConv::pack_variant(v, 32, 3, 3, 3, &w) else { continue };
+        let id = BenchmarkId::new(label(v.name, v.isa), "stem_h224_cin3_cout32_k3_s2");
+        g.bench_function(id, |b| {
+            b.iter(|| conv::conv2d(&s, black_box(&input), &pw, &bias, Activation::Relu6, &mut out, 0..112))
+        });
+    }
+    g.finish();
+}
+
+fn bench_pool(c: &mut Criterion) {
+    let mut g = c.benchmark_group("global_avg_pool");
+    g.measurement_time(Duration::from_secs(1)).warm_up_time(Duration::from_millis(200)).sample_size(20);
+    let input = values(49 * 1280, 1);
+    let mut out = vec![0.0f32; 1280];
+    g.throughput(Throughput::Elements(49 * 1280));
+    for v in pool::VARIANTS {
+        if !v.is_supported() {
+            continue;
+        }
+        let id = BenchmarkId::new(label(v.name, v.isa), "hw49_c1280");
+        g.bench_function(id, |b| {
+            b.iter(|| pool::global_avg_pool_variant(v, 49, 1280, black_box(&input), &mut out))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_gemm, bench_dwconv, bench_conv, bench_pool);
 criterion_main!(benches);

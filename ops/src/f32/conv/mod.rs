@@ -1,10 +1,68 @@
 //! Dense (or grouped) 2-D convolution, NHWC, for the layers that are neither pointwise
 //! nor depthwise (the 3-channel stem, MobileViT's 3x3 convolutions).
+//!
+//! # Variants
+//! All kernels are listed in [`VARIANTS`]. The SIMD variants vectorise over output channels in
+//! blocks of `block` channels (two registers), with weights packed per block:
+//! `data[((blk * kh * kw + t) * cin_g + ci) * block + l]` for output channel `blk * block + l`
+//! (zero past `cout`). For one kernel row, taps `(kx, ci)` are contiguous in both the NHWC input
+//! and the packed weights, so the inner loop is one run of `kw * cin` broadcast-FMAs. Interior
+//! pixels go several at a time (sharing each weight load); border pixels one at a time with
+//! per-tap checks. Grouped convolutions (`groups > 1`) run a plain loop over the same layout.
+//!
+//! # Determinism
+//! Every output element is `act((sum over in-bounds taps in (ky, kx, ci) order) + bias)` with
+//! the same operations on every path, so any split of the output rows is bit-identical.
 
 use crate::{Activation, Isa, Pad4};
 use std::ops::Range;
 
+pub mod avx2;
+pub mod avx512;
 pub mod scalar;
+pub mod wide;
+
+/// Descriptor of one convolution kernel variant.
+#[derive(Debug)]
+pub struct ConvVariant {
+    /// Kernel name, e.g. `f32_conv_4px32c_avx512`.
+    pub name: &'static str,
+    /// Instruction set the kernel needs.
+    pub isa: Isa,
+    /// Output channels per weight block (1 for the scalar layout).
+    pub block: usize,
+    run: ConvFn,
+}
+
+/// Signature of a variant's entry point.
+///
+/// # Safety
+/// The caller guarantees what [`conv2d`] checks (shape, slice lengths, weights packed by this
+/// variant and matching the shape) and that the CPU supports the ISA.
+type ConvFn = unsafe fn(&ConvShape, &[f32], &PackedConv, &[f32], Activation, &mut [f32], Range<usize>);
+
+impl ConvVariant {
+    /// True when this CPU can run the variant.
+    pub fn is_supported(&self) -> bool {
+        self.isa.is_supported()
+    }
+
+    fn packed_len(&self, cout: usize, per_out: usize) -> usize {
+        cout.div_ceil(self.block) * self.block * per_out
+    }
+}
+
+/// All convolution variants, reference first. Tests and benches iterate this list.
+pub static VARIANTS: &[ConvVariant] = &[scalar::VARIANT, wide::VARIANT, avx2::VARIANT, avx512::VARIANT];
+
+fn default_variant(isa: Isa) -> &'static ConvVariant {
+    match isa {
+        Isa::Scalar => &VARIANTS[0],
+        Isa::Wide => &VARIANTS[1],
+        Isa::Avx2 => &VARIANTS[2],
+        Isa::Avx512 => &VARIANTS[3],
+    }
+}
 
 /// Geometry of one grouped convolution over one image.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -35,8 +93,9 @@ pub struct ConvShape {
     pub ow: usize,
 }
 
-/// Convolution weights packed as `data[((ky * kw + kx) * cin_g + ci) * cout + co]`
-/// (tap, input channel within the group, output channel).
+/// Convolution weights packed for one variant: `data[((ky * kw + kx) * cin_g + ci) * cout + co]`
+/// (tap, input channel within the group, output channel) for the scalar reference, output
+/// channel blocks for the SIMD variants (see the module docs).
 #[derive(Clone, Debug)]
 pub struct PackedConv {
     /// Output channels.
@@ -47,10 +106,12 @@ pub struct PackedConv {
     pub kh: usize,
     /// Kernel columns.
     pub kw: usize,
-    /// The variant this buffer was packed for.
+    /// The ISA of the variant this buffer was packed for (informational: dispatch uses the
+    /// variant recorded by the constructor).
     pub isa: Isa,
     /// Packed values.
     pub data: Vec<f32>,
+    variant: &'static ConvVariant,
 }
 
 impl PackedConv {
@@ -59,18 +120,111 @@ impl PackedConv {
     /// # Panics
     /// If `w.len() != cout * cin_g * kh * kw` (a planner bug).
     pub fn pack(isa: Isa, cout: usize, cin_g: usize, kh: usize, kw: usize, w: &[f32]) -> PackedConv {
+        let isa = isa.min(Isa::detect());
+        PackedConv::pack_variant(default_variant(isa), cout, cin_g, kh, kw, w)
+            .expect("the default variant is supported")
+    }
+
+    /// Packs for one given variant, or `None` when this CPU cannot run it (tests, benches).
+    ///
+    /// # Panics
+    /// If `w.len() != cout * cin_g * kh * kw`.
+    pub fn pack_variant(
+        v: &'static ConvVariant,
+        cout: usize,
+        cin_g: usize,
+        kh: usize,
+        kw: usize,
+        w: &[f32],
+    ) -> Option<PackedConv> {
         assert_eq!(w.len(), cout * cin_g * kh * kw, "PackedConv::pack: wrong length");
-        let _ = isa;
-        let mut data = vec![0.0f32; w.len()];
+        if !v.is_supported() {
+            return None;
+        }
+        let per_out = cin_g * kh * kw;
+        let mut data = vec![0.0f32; v.packed_len(cout, per_out)];
         for co in 0..cout {
             for ci in 0..cin_g {
                 for t in 0..kh * kw {
-                    data[(t * cin_g + ci) * cout + co] = w[(co * cin_g + ci) * kh * kw + t];
+                    data[weight_index(v.block, cout, cin_g, kh * kw, co, t, ci)] =
+                        w[(co * cin_g + ci) * kh * kw + t];
                 }
             }
         }
-        PackedConv { cout, cin_g, kh, kw, isa: Isa::Scalar, data }
+        Some(PackedConv { cout, cin_g, kh, kw, isa: v.isa, data, variant: v })
     }
+
+    /// The variant whose layout this buffer holds.
+    pub fn variant(&self) -> &'static ConvVariant {
+        self.variant
+    }
+}
+
+/// Index of weight `(co, tap t, ci)` in the layout of a variant with output block `block`.
+fn weight_index(
+    block: usize,
+    cout: usize,
+    cin_g: usize,
+    taps: usize,
+    co: usize,
+    t: usize,
+    ci: usize,
+) -> usize {
+    if block == 1 {
+        (t * cin_g + ci) * cout + co
+    } else {
+        (((co / block) * taps + t) * cin_g + ci) * block + co % block
+    }
+}
+
+/// Plain-loop grouped convolution over any variant's layout (the SIMD variants' path for
+/// `groups > 1`): the reference's loop with the layout's weight index.
+fn grouped(
+    s: &ConvShape,
+    input: &[f32],
+    w: &PackedConv,
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+    rows: Range<usize>,
+) {
+    let cin_g = s.cin / s.groups;
+    let cout_g = s.cout / s.groups;
+    let block = w.variant.block;
+    for (ri, oy) in rows.enumerate() {
+        for ox in 0..s.ow {
+            for co in 0..s.cout {
+                let g = co / cout_g;
+                let mut acc = 0.0f32;
+                for ky in 0..s.kh {
+                    let iy = (oy * s.sh + ky) as isize - s.pad.top as isize;
+                    if iy < 0 || iy >= s.h as isize {
+                        continue;
+                    }
+                    for kx in 0..s.kw {
+                        let ix = (ox * s.sw + kx) as isize - s.pad.left as isize;
+                        if ix < 0 || ix >= s.w as isize {
+                            continue;
+                        }
+                        let px = (iy as usize * s.w + ix as usize) * s.cin + g * cin_g;
+                        let t = ky * s.kw + kx;
+                        for ci in 0..cin_g {
+                            let wi = weight_index(block, s.cout, cin_g, s.kh * s.kw, co, t, ci);
+                            acc += input[px + ci] * w.data[wi];
+                        }
+                    }
+                }
+                out[(ri * s.ow + ox) * s.cout + co] = act.apply(acc + bias[co]);
+            }
+        }
+    }
+}
+
+/// Output pixels `ox` whose taps are all inside the row: `[lo, hi)`.
+fn interior_x(s: &ConvShape) -> (usize, usize) {
+    let lo = s.pad.left.div_ceil(s.sw).min(s.ow);
+    let hi = if s.w + s.pad.left >= s.kw { ((s.w + s.pad.left - s.kw) / s.sw + 1).min(s.ow) } else { 0 };
+    (lo, hi.max(lo))
 }
 
 /// Computes output rows `rows` of `act(conv(input) + bias)` into `out`
@@ -98,5 +252,14 @@ pub fn conv2d(
     );
     assert!(bias.len() >= s.cout, "conv2d: bias too short");
     assert!(rows.end <= s.oh && out.len() >= rows.len() * s.ow * s.cout, "conv2d: out too short");
-    scalar::conv2d(s, input, w, bias, act, out, rows)
+    assert!(s.sh > 0 && s.sw > 0, "conv2d: zero stride");
+    let v = w.variant;
+    assert!(v.is_supported(), "conv2d: {} is not supported by this CPU", v.name);
+    assert!(w.data.len() >= v.packed_len(w.cout, w.cin_g * w.kh * w.kw), "conv2d: packed data too short");
+    if s.groups > 1 {
+        return grouped(s, input, w, bias, act, out, rows);
+    }
+    // SAFETY: the asserts above establish every precondition of ConvFn (groups == 1 here):
+    // shape and slices agree, the weights have v's layout and length, the CPU supports v.isa.
+    unsafe { (v.run)(s, input, w, bias, act, out, rows) }
 }

@@ -3,7 +3,7 @@
 //!
 //! Why it wins: per tap and 8 channels the interior loop issues one (masked) input load and one
 //! FMA, with the weights already in registers. Indicative figures (Intel(R) Xeon(R) Processor,
-//! model 167, best of 15 runs on a shared 2-core VM) are in the docs of [`VARIANT`].
+//! model 167, best of 15 runs on a shared 2-core VM) are in the docs of `VARIANT`.
 
 use super::{interior_x, DwShape, DwVariant, PackedDw};
 use crate::{Activation, Isa};

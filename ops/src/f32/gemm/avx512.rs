@@ -4,7 +4,7 @@
 //! Why it wins: an `MR x 32` tile needs `MR` broadcasts and 2 panel loads per `2 * MR` FMAs,
 //! so at `MR = 12` the two FMA ports, not the load ports, are the limit (24 of 32 zmm hold
 //! accumulators). Measured on Intel(R) Xeon(R) Processor (family 6 model 167, 2 shared
-//! cores, noisy): see the figures in the docs of [`VARIANT_12X32`] and [`VARIANT_8X32`].
+//! cores, noisy): see the figures in the docs of `VARIANT_12X32` and `VARIANT_8X32`.
 
 use super::{drive, pack_panels, panels_len, Epilogue, GemmVariant, Geom, PackedB, TileArgs};
 use crate::Isa;

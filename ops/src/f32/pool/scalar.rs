@@ -1,12 +1,16 @@
-//! Pooling.
+//! Reference global average pooling: plain loops.
 
-/// Global average pooling of one NHWC image: `out[ch] = mean over pixels of input[.., ch]`.
-///
-/// Sums in f32 in pixel order, then multiplies by `1 / hw` (as PyTorch's CPU mean does for
-/// contiguous reductions up to rounding).
+use super::PoolVariant;
+use crate::Isa;
+
+/// The reference.
+pub(super) const VARIANT: PoolVariant =
+    PoolVariant { name: "f32_gavgpool_c1_scalar", isa: Isa::Scalar, lanes: 1, run: global_avg_pool };
+
+/// Reference; see [`super::global_avg_pool`].
 ///
 /// # Panics
-/// If `input.len() < hw * c` or `out.len() < c` (planner bugs).
+/// If `input.len() < hw * c` or `out.len() < c`.
 pub fn global_avg_pool(hw: usize, c: usize, input: &[f32], out: &mut [f32]) {
     assert!(input.len() >= hw * c && out.len() >= c, "global_avg_pool: slice too short");
     let out = &mut out[..c];
