@@ -1,7 +1,12 @@
 //! float32 kernels, NHWC activations.
 
+pub mod attention;
 pub mod conv;
 pub mod dwconv;
 pub mod gemm;
+pub mod layernorm;
+pub mod patches;
 pub mod pool;
+pub mod resize;
+pub mod silu;
 pub mod softmax;
