@@ -161,6 +161,35 @@ impl Session {
         Ok((Tensor::new(vec![n, classes], out)?, taps))
     }
 
+    /// Runs once and returns the wall time of every step (node name, kind, seconds), for
+    /// profiling. Allocates.
+    pub fn profile(&mut self, input: &Tensor) -> Result<Vec<(String, &'static str, f64)>, Error> {
+        let (n, h, w) = self.check_input(input.shape(), input.data().len())?;
+        self.prepare(n, h, w)?;
+        let Some(plan) = self.plan.take() else {
+            return Err(Error::InvalidConfig { key: "plan".into(), reason: "no plan".into() });
+        };
+        let arena = &mut self.arena[..plan.arena_len];
+        nchw_to_nhwc(input.data(), plan.input_shape, &mut arena[plan.input.clone()]);
+        let mut times = Vec::with_capacity(plan.steps.len());
+        let model = &*self.model;
+        let (pool, threads) = (self.pool.as_ref(), self.threads);
+        let mut run_all = |arena: &mut [f32]| {
+            for step in &plan.steps {
+                let t = std::time::Instant::now();
+                run_step(model, step, arena, pool, threads);
+                let node = &model.graph.nodes[step.node];
+                times.push((node.name.clone(), node.op.kind(), t.elapsed().as_secs_f64()));
+            }
+        };
+        match pool {
+            Some(p) => p.install(|| run_all(arena)),
+            None => run_all(arena),
+        }
+        self.plan = Some(plan);
+        Ok(times)
+    }
+
     fn check_input(&self, shape: &[usize], len: usize) -> Result<(usize, usize, usize), Error> {
         let c = self.model.graph.input_channels;
         let expected = || format!("[N, {c}, H, W] float32");

@@ -39,6 +39,9 @@ pub struct BenchArgs {
     /// One JSON object on stdout.
     #[arg(long)]
     json: bool,
+    /// Also print time per layer (median over the timed runs) and per op kind.
+    #[arg(long)]
+    profile: bool,
 }
 
 /// Peak resident memory of this process in bytes (Linux `VmHWM`), if known.
@@ -89,6 +92,9 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     let median = times[times.len() / 2];
     let min = times[0];
     let p90 = times[(times.len() * 9 / 10).min(times.len() - 1)];
+    if a.profile {
+        print_profile(&mut session, &x, a.runs.min(50))?;
+    }
     let rss = peak_rss();
     let gmacs = macs as f64 / (median * 1e-3) / 1e9;
     if a.json {
@@ -126,5 +132,29 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
             rss.map_or("n/a".into(), |b| format!("{:.1} MB", b as f64 / 1e6))
         );
     }
+    Ok(())
+}
+
+fn print_profile(session: &mut stairnet::engine::Session, x: &Tensor, runs: usize) -> Result<(), CliError> {
+    let mut all: Vec<Vec<(String, &'static str, f64)>> = Vec::new();
+    for _ in 0..runs.max(1) {
+        all.push(session.profile(x)?);
+    }
+    let steps = all[0].len();
+    let mut by_kind: std::collections::BTreeMap<&str, f64> = Default::default();
+    let mut total = 0.0;
+    eprintln!("{:<28} {:<16} {:>10}", "layer", "kind", "median ms");
+    for i in 0..steps {
+        let mut t: Vec<f64> = all.iter().map(|r| r[i].2).collect();
+        t.sort_by(|p, q| p.total_cmp(q));
+        let med = t[t.len() / 2] * 1e3;
+        total += med;
+        *by_kind.entry(all[0][i].1).or_default() += med;
+        eprintln!("{:<28} {:<16} {:>10.4}", all[0][i].0, all[0][i].1, med);
+    }
+    for (k, v) in by_kind {
+        eprintln!("{k:<28} {:>10.3} ms ({:.1}%)", v, 100.0 * v / total);
+    }
+    eprintln!("{:<28} {:>10.3} ms", "sum of layer medians", total);
     Ok(())
 }
