@@ -62,7 +62,7 @@ const GEMM_SHAPES: &[(usize, usize, usize)] = &[
 
 fn bench_gemm(c: &mut Criterion) {
     let mut g = c.benchmark_group("gemm");
-    g.measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300)).sample_size(20);
+    g.measurement_time(Duration::from_secs(1)).warm_up_time(Duration::from_millis(200)).sample_size(20);
     for &(m, k, n) in GEMM_SHAPES {
         let a = values(m * k, 1);
         let b = values(k * n, 2);
@@ -103,7 +103,7 @@ pub fn dw_shape(h: usize, c: usize, k: usize, stride: usize) -> DwShape {
 
 fn bench_dwconv(c: &mut Criterion) {
     let mut g = c.benchmark_group("dwconv");
-    g.measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300)).sample_size(20);
+    g.measurement_time(Duration::from_secs(1)).warm_up_time(Duration::from_millis(200)).sample_size(20);
     for &(h, ch, k, stride) in DW_SHAPES {
         let s = dw_shape(h, ch, k, stride);
         let input = values(h * h * ch, 1);
@@ -126,7 +126,7 @@ fn bench_dwconv(c: &mut Criterion) {
 
 fn bench_conv(c: &mut Criterion) {
     let mut g = c.benchmark_group("conv");
-    g.measurement_time(Duration::from_secs(2)).warm_up_time(Duration::from_millis(300)).sample_size(20);
+    g.measurement_time(Duration::from_secs(1)).warm_up_time(Duration::from_millis(200)).sample_size(20);
     // The MobileNetV2 stem: 224x224x3 -> 112x112x32, 3x3 stride 2, PyTorch padding.
     let pad = Pad4::same(1);
     let s = ConvShape {
