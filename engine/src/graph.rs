@@ -71,6 +71,8 @@ pub struct Conv {
     pub bias: Vec<f32>,
     /// Activation after bias and residual.
     pub act: Activation,
+    /// Apply SiLU after `act` (MobileViT); run on each output block while it is in cache.
+    pub silu: bool,
 }
 
 /// A fully connected layer `[n, k] -> [n, m]`.
@@ -88,15 +90,56 @@ pub struct Dense {
     pub act: Activation,
 }
 
+/// Layer normalisation over the channel axis (tokens or pixels).
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    /// Scale, one per channel.
+    pub gamma: Vec<f32>,
+    /// Shift, one per channel.
+    pub beta: Vec<f32>,
+    /// Epsilon added to the variance.
+    pub eps: f32,
+}
+
+/// Target size of a bilinear resize.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ResizeTo {
+    /// Round height and width up to multiples of 2 (identity when already even).
+    EvenCeil,
+    /// The spatial size of another value.
+    Like(ValueId),
+}
+
 /// An operation of the graph.
+///
+/// Values are NHWC `[n, h, w, c]`; token sequences are stored as `[sequences, tokens, 1, d]`.
 #[derive(Clone, Debug)]
 pub enum Op {
     /// Convolution; inputs: `[x]` or `[x, residual]` (residual added before the activation).
+    /// A 1x1 convolution over tokens is a Linear layer.
     Conv(Conv),
     /// Global average pooling: NHWC `[n, h, w, c]` to `[n, 1, 1, c]`.
     GlobalAvgPool,
     /// Dense layer over `[n, 1, 1, k]`.
     Dense(Dense),
+    /// Layer normalisation of each row of `c` values.
+    LayerNorm(LayerNorm),
+    /// Multi-head self-attention over fused `qkv` tokens `[s, n, 1, 3d]` to `[s, n, 1, d]`.
+    Attention {
+        /// Heads (`d` is a multiple).
+        heads: usize,
+    },
+    /// MobileViT 2x2 unfold: NHWC `[b, h, w, c]` (even `h`, `w`) to tokens `[4b, hw/4, 1, c]`.
+    Unfold2x2,
+    /// Inverse of [`Op::Unfold2x2`]; the map size is that of value `like`.
+    Fold2x2 {
+        /// A value with the target `[b, h, w, _]`.
+        like: ValueId,
+    },
+    /// Bilinear resize (PyTorch `align_corners=False`, no antialiasing).
+    Resize(ResizeTo),
+    /// Channel concatenation of two NHWC values with the same pixels (first input first).
+    Concat,
 }
 
 impl Op {
@@ -106,6 +149,12 @@ impl Op {
             Op::Conv(c) => c.weights.family(),
             Op::GlobalAvgPool => "global_avg_pool",
             Op::Dense(_) => "dense",
+            Op::LayerNorm(_) => "layer_norm",
+            Op::Attention { .. } => "attention",
+            Op::Unfold2x2 => "unfold",
+            Op::Fold2x2 { .. } => "fold",
+            Op::Resize(_) => "resize",
+            Op::Concat => "concat",
         }
     }
 }
@@ -182,6 +231,12 @@ impl Conv {
         } else {
             ConvWeights::General(PackedConv::pack(isa, cout, cin / groups, kh, kw, w))
         };
-        Conv { cin, cout, kernel, stride, pad, groups, weights, bias, act }
+        Conv { cin, cout, kernel, stride, pad, groups, weights, bias, act, silu: false }
+    }
+
+    /// The same convolution followed by SiLU.
+    pub fn with_silu(mut self) -> Conv {
+        self.silu = true;
+        self
     }
 }

@@ -99,7 +99,8 @@ impl Model {
                         }
                 }
                 Op::Dense(d) => d.bias.len() + d.weights.data.len(),
-                Op::GlobalAvgPool => 0,
+                Op::LayerNorm(l) => l.gamma.len() + l.beta.len(),
+                _ => 0,
             };
         }
         n * 4
@@ -120,7 +121,8 @@ impl Model {
                         (c.cout * (c.cin / c.groups) * c.kernel.0 * c.kernel.1 + c.cout) as u64,
                     ),
                     Op::Dense(d) => (None, None, (d.k * d.m + d.m) as u64),
-                    Op::GlobalAvgPool => (None, None, 0),
+                    Op::LayerNorm(l) => (None, None, (l.gamma.len() + l.beta.len()) as u64),
+                    _ => (None, None, 0),
                 };
                 LayerRow {
                     name: node.name.clone(),

@@ -56,6 +56,24 @@ pub enum StepGeom {
         /// Pixels per image.
         hw: usize,
     },
+    /// Row-wise op (layer norm) over `rows` rows.
+    Rows {
+        /// Rows.
+        rows: usize,
+    },
+    /// Attention over `seqs` sequences of `n` tokens of width `d`.
+    Attention {
+        /// Sequences.
+        seqs: usize,
+        /// Tokens per sequence.
+        n: usize,
+        /// Model width (`qkv` has `3d` channels).
+        d: usize,
+        /// Heads.
+        heads: usize,
+    },
+    /// Data movement defined by the input and output shapes (unfold, fold, resize, concat).
+    Map,
 }
 
 /// One step of a plan.
@@ -73,8 +91,13 @@ pub struct Step {
     pub in_shape: Shape,
     /// Output shape.
     pub out_shape: Shape,
-    /// Multiply-accumulates of this step.
+    /// Multiply-accumulates of this step (convolutions and linear layers).
     pub macs: u64,
+    /// Multiply-accumulates of attention matrix products (counted apart, as
+    /// ARCHITECTURES.md does).
+    pub attn_macs: u64,
+    /// Arena range of scratch space used only during this step.
+    pub scratch: Range<usize>,
 }
 
 /// A plan for one input size.
@@ -94,6 +117,8 @@ pub struct Plan {
     pub arena_len: usize,
     /// Shapes of every value.
     pub shapes: Vec<Shape>,
+    /// Whether each value is a token sequence `[sequences, tokens, 1, d]` rather than a map.
+    pub tokens: Vec<bool>,
 }
 
 fn bad_input(input: Shape, reason: String) -> Error {
@@ -158,6 +183,7 @@ impl Plan {
             return Err(bad_input(input_shape, "batch, height and width must be at least 1".into()));
         }
         let mut shapes: Vec<Option<Shape>> = vec![None; graph.num_values];
+        let mut tokens = vec![false; graph.num_values];
         shapes[Graph::INPUT.0] = Some(input_shape);
 
         // Last reader of every value, so its range can be reused afterwards.
@@ -195,6 +221,15 @@ impl Plan {
                 key: node.name.clone(),
                 reason: "node has no input".into(),
             })?)?;
+            let mut attn_macs = 0u64;
+            let mut scratch_len = 0usize;
+            let is_tokens = match &node.op {
+                Op::Unfold2x2 => true,
+                Op::Fold2x2 { .. } | Op::GlobalAvgPool | Op::Dense(_) => false,
+                _ => tokens[node.inputs[0].0],
+            };
+            let shape_of = |v: ValueId| shapes.get(v.0).copied().flatten();
+            let bad_config = |reason: String| Error::InvalidConfig { key: node.name.clone(), reason };
             let (geom, out, macs) = match &node.op {
                 Op::Conv(c) => {
                     if x.c != c.cin {
@@ -275,12 +310,88 @@ impl Plan {
                         (x.n * d.k * d.m) as u64,
                     )
                 }
+                Op::LayerNorm(l) => {
+                    if l.gamma.len() != x.c {
+                        return Err(bad_config(format!(
+                            "normalises {} channels, gets {}",
+                            l.gamma.len(),
+                            x.c
+                        )));
+                    }
+                    (StepGeom::Rows { rows: x.n * x.h * x.w }, x, 0)
+                }
+                Op::Attention { heads } => {
+                    let d = x.c / 3;
+                    let hd = if *heads > 0 { d / heads } else { 0 };
+                    if x.c % 3 != 0
+                        || hd == 0
+                        || d % heads != 0
+                        || hd > stairnet_ops::f32::attention::MAX_HEAD_DIM
+                    {
+                        return Err(bad_config(format!(
+                            "{} qkv channels do not split into {heads} heads",
+                            x.c
+                        )));
+                    }
+                    let n = x.h * x.w;
+                    attn_macs = 2 * (x.n * n * n * d) as u64;
+                    scratch_len = d * n * x.n;
+                    (
+                        StepGeom::Attention { seqs: x.n, n, d, heads: *heads },
+                        Shape { n: x.n, h: x.h, w: x.w, c: d },
+                        0,
+                    )
+                }
+                Op::Unfold2x2 => {
+                    if x.h % 2 != 0 || x.w % 2 != 0 {
+                        return Err(bad_input(
+                            input_shape,
+                            format!("layer {} needs an even map, gets {}x{}", node.name, x.h, x.w),
+                        ));
+                    }
+                    (StepGeom::Map, Shape { n: x.n * 4, h: x.h * x.w / 4, w: 1, c: x.c }, 0)
+                }
+                Op::Fold2x2 { like } => {
+                    let l =
+                        shape_of(*like).ok_or_else(|| bad_config("fold target not computed yet".into()))?;
+                    if x.n != 4 * l.n || x.h * x.w * 4 != l.h * l.w || l.h % 2 != 0 || l.w % 2 != 0 {
+                        return Err(bad_config(format!("tokens {x:?} do not fold into {l:?}")));
+                    }
+                    (StepGeom::Map, Shape { n: l.n, h: l.h, w: l.w, c: x.c }, 0)
+                }
+                Op::Resize(to) => {
+                    let (h, w) = match to {
+                        crate::graph::ResizeTo::EvenCeil => (x.h.div_ceil(2) * 2, x.w.div_ceil(2) * 2),
+                        crate::graph::ResizeTo::Like(v) => {
+                            let l = shape_of(*v)
+                                .ok_or_else(|| bad_config("resize target not computed yet".into()))?;
+                            (l.h, l.w)
+                        }
+                    };
+                    (StepGeom::Map, Shape { n: x.n, h, w, c: x.c }, 0)
+                }
+                Op::Concat => {
+                    let b = node
+                        .inputs
+                        .get(1)
+                        .and_then(|v| shape_of(*v))
+                        .ok_or_else(|| bad_config("concat needs two inputs".into()))?;
+                    if (b.n, b.h, b.w) != (x.n, x.h, x.w) {
+                        return Err(bad_config(format!("cannot concatenate {x:?} and {b:?}")));
+                    }
+                    (StepGeom::Map, Shape { c: x.c + b.c, ..x }, 0)
+                }
             };
             let inputs =
                 node.inputs.iter().map(|v| get(*v).map(|(_, r)| r)).collect::<Result<Vec<_>, _>>()?;
             let output = arena.alloc(numel(out)?);
             shapes[node.output.0] = Some(out);
             ranges[node.output.0] = Some(output.clone());
+            tokens[node.output.0] = is_tokens;
+            let scratch = if scratch_len > 0 { arena.alloc(scratch_len) } else { 0..0 };
+            if !scratch.is_empty() {
+                arena.release(scratch.clone());
+            }
             // Release inputs whose last reader is this node (after allocating the output,
             // so that an output never aliases its own inputs).
             for (j, v) in node.inputs.iter().enumerate() {
@@ -291,7 +402,17 @@ impl Plan {
                     }
                 }
             }
-            steps.push(Step { node: i, geom, inputs, output, in_shape: x, out_shape: out, macs });
+            steps.push(Step {
+                node: i,
+                geom,
+                inputs,
+                output,
+                in_shape: x,
+                out_shape: out,
+                macs,
+                attn_macs,
+                scratch,
+            });
         }
         let input = ranges[Graph::INPUT.0].clone().unwrap_or(0..0);
         let (Some(output_shape), Some(output)) = (shapes[graph.output.0], ranges[graph.output.0].clone())
@@ -302,11 +423,16 @@ impl Plan {
             });
         };
         let shapes = shapes.into_iter().map(|s| s.unwrap_or(Shape { n: 0, h: 0, w: 0, c: 0 })).collect();
-        Ok(Plan { input_shape, steps, input, output, output_shape, arena_len: arena.len, shapes })
+        Ok(Plan { input_shape, steps, input, output, output_shape, arena_len: arena.len, shapes, tokens })
     }
 
-    /// Total multiply-accumulates of one run.
+    /// Multiply-accumulates of convolutions and linear layers in one run.
     pub fn macs(&self) -> u64 {
         self.steps.iter().map(|s| s.macs).sum()
+    }
+
+    /// Multiply-accumulates of attention matrix products in one run.
+    pub fn attention_macs(&self) -> u64 {
+        self.steps.iter().map(|s| s.attn_macs).sum()
     }
 }

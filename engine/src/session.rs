@@ -6,7 +6,7 @@ use crate::model::Model;
 use crate::plan::{Plan, Shape, Step, StepGeom};
 use crate::tensor::Tensor;
 use rayon::prelude::*;
-use stairnet_ops::f32::{conv, dwconv, gemm, pool};
+use stairnet_ops::f32::{attention, conv, dwconv, gemm, layernorm, patches, pool, resize, silu};
 use std::ops::Range;
 use std::sync::Arc;
 
@@ -148,9 +148,16 @@ impl Session {
             for (slot, &idx) in captured.iter_mut().zip(&wanted) {
                 if idx == step.node {
                     let s = step.out_shape;
-                    let mut t = vec![0.0f32; s.numel()];
-                    nhwc_to_nchw(&arena[step.output.start..step.output.start + s.numel()], s, &mut t);
-                    *slot = Some(Tensor::new(vec![s.n, s.c, s.h, s.w], t)?);
+                    let src = &arena[step.output.start..step.output.start + s.numel()];
+                    let node_out = self.model.graph.nodes[step.node].output;
+                    *slot = Some(if plan.tokens[node_out.0] {
+                        // Token sequences keep their `[sequences, tokens, d]` layout.
+                        Tensor::new(vec![s.n, s.h * s.w, s.c], src.to_vec())?
+                    } else {
+                        let mut t = vec![0.0f32; s.numel()];
+                        nhwc_to_nchw(src, s, &mut t);
+                        Tensor::new(vec![s.n, s.c, s.h, s.w], t)?
+                    });
                 }
             }
         }
@@ -286,26 +293,50 @@ fn nhwc_to_nchw(src: &[f32], s: Shape, dst: &mut [f32]) {
     }
 }
 
-/// Splits `arena` into the output range (mutable) and up to two input ranges (shared).
-/// The planner guarantees that outputs never overlap inputs.
+/// Splits `arena` into the output and scratch ranges (mutable) and up to two input ranges
+/// (shared). The planner guarantees that these ranges never overlap.
+struct Io<'a> {
+    out: &'a mut [f32],
+    scratch: &'a mut [f32],
+    x: &'a [f32],
+    second: Option<&'a [f32]>,
+}
+
 fn split_io<'a>(
     arena: &'a mut [f32],
     out: &Range<usize>,
+    scratch: &Range<usize>,
     ins: &[Range<usize>],
-) -> (&'a mut [f32], &'a [f32], Option<&'a [f32]>) {
+) -> Io<'a> {
     let (left, rest) = arena.split_at_mut(out.start);
     let (o, right) = rest.split_at_mut(out.len());
-    let (left, right): (&'a [f32], &'a [f32]) = (left, right);
-    let pick = |r: &Range<usize>| -> &'a [f32] {
-        if r.end <= out.start {
-            &left[r.clone()]
+    let mut shared: [(usize, &'a [f32]); 3] = [(0, &[]), (0, &[]), (0, &[])];
+    let mut count = 0;
+    let mut sc: &'a mut [f32] = &mut [];
+    for (off, piece) in [(0usize, left), (out.end, right)] {
+        if !scratch.is_empty() && scratch.start >= off && scratch.end <= off + piece.len() {
+            let (a, rest) = piece.split_at_mut(scratch.start - off);
+            let (s, b) = rest.split_at_mut(scratch.len());
+            sc = s;
+            shared[count] = (off, a);
+            shared[count + 1] = (scratch.end, b);
+            count += 2;
         } else {
-            &right[r.start - out.end..r.end - out.end]
+            shared[count] = (off, piece);
+            count += 1;
         }
+    }
+    let pick = |r: &Range<usize>| -> &'a [f32] {
+        for &(off, p) in &shared[..count] {
+            if r.start >= off && r.end <= off + p.len() {
+                return &p[r.start - off..r.end - off];
+            }
+        }
+        &[]
     };
-    let a = pick(&ins[0]);
-    let b = ins.get(1).map(pick);
-    (o, a, b)
+    let x = ins.first().map_or(&[][..], pick);
+    let second = ins.get(1).map(pick);
+    Io { out: o, scratch: sc, x, second }
 }
 
 /// Calls `f(rows, out_chunk)` over disjoint chunks of `rows` rows of `row_len` values,
@@ -340,8 +371,13 @@ fn for_rows<F>(
 
 fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::ThreadPool>, threads: usize) {
     let node = &model.graph.nodes[step.node];
-    let (out, x, res) = split_io(arena, &step.output, &step.inputs);
+    let Io { out, scratch, x, second: res } = split_io(arena, &step.output, &step.scratch, &step.inputs);
     let (xs, os) = (step.in_shape, step.out_shape);
+    let post = |c: &crate::graph::Conv, o: &mut [f32]| {
+        if c.silu {
+            silu::silu_inplace(o);
+        }
+    };
     match (&node.op, step.geom) {
         (Op::Conv(c), StepGeom::Gemm { m }) => {
             let ConvWeights::Pointwise(b) = &c.weights else { return };
@@ -354,6 +390,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
                     act: c.act,
                 };
                 gemm::gemm(rows.len(), &x[rows.start * k..rows.end * k], k, b, o, nn, &epi);
+                post(c, o);
             });
         }
         (Op::Conv(c), StepGeom::Depthwise(s)) => {
@@ -365,6 +402,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
                     let o = &mut o[off * row_len..(off + r.len()) * row_len];
                     dwconv::dwconv(&s, input, wt, &c.bias, c.act, o, r);
                 });
+                post(c, o);
             });
         }
         (Op::Conv(c), StepGeom::Conv(s)) => {
@@ -376,6 +414,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
                     let o = &mut o[off * row_len..(off + r.len()) * row_len];
                     conv::conv2d(&s, input, wt, &c.bias, c.act, o, r);
                 });
+                post(c, o);
             });
         }
         (Op::GlobalAvgPool, StepGeom::Pool { hw }) => {
@@ -391,6 +430,36 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
         (Op::Dense(d), StepGeom::Gemm { m }) => {
             let epi = gemm::Epilogue { bias: Some(&d.bias), residual: None, act: d.act };
             gemm::gemm(m, &x[..m * d.k], d.k, &d.weights, &mut out[..m * os.c], os.c, &epi);
+        }
+        (Op::LayerNorm(l), StepGeom::Rows { rows }) => {
+            let c = xs.c;
+            for_rows(pool, threads, rows, c, 1, out, |r, o| {
+                layernorm::layer_norm(r.len(), c, &x[r.start * c..r.end * c], &l.gamma, &l.beta, l.eps, o);
+            });
+        }
+        (Op::Attention { .. }, StepGeom::Attention { seqs, n, d, heads }) => {
+            // k transposed once per sequence, then query rows in parallel.
+            for_rows(pool, threads, seqs, d * n, 1, scratch, |r, kt| {
+                for (i, seq) in r.enumerate() {
+                    attention::transpose_k(n, d, &x[seq * n * 3 * d..], &mut kt[i * d * n..(i + 1) * d * n]);
+                }
+            });
+            let kt: &[f32] = scratch;
+            for_rows(pool, threads, seqs * n, d, 1, out, |rows, o| {
+                for_images(rows, n, |seq, r, off| {
+                    let o = &mut o[off * d..(off + r.len()) * d];
+                    let qkv = &x[seq * n * 3 * d..(seq + 1) * n * 3 * d];
+                    attention::attend(n, d, heads, qkv, &kt[seq * d * n..(seq + 1) * d * n], o, r);
+                });
+            });
+        }
+        (Op::Unfold2x2, StepGeom::Map) => patches::unfold_2x2(xs.n, xs.h, xs.w, xs.c, x, out),
+        (Op::Fold2x2 { .. }, StepGeom::Map) => patches::fold_2x2(os.n, os.h, os.w, os.c, x, out),
+        (Op::Resize(_), StepGeom::Map) => resize::resize_bilinear(xs.n, xs.h, xs.w, xs.c, x, os.h, os.w, out),
+        (Op::Concat, StepGeom::Map) => {
+            if let Some(b) = res {
+                patches::concat_channels(xs.n * xs.h * xs.w, x, xs.c, b, os.c - xs.c, out);
+            }
         }
         // The planner pairs every op with its geometry; other pairs cannot occur.
         _ => {}

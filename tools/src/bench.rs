@@ -98,7 +98,7 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     let rss = peak_rss();
     let gmacs = macs as f64 / (median * 1e-3) / 1e9;
     if a.json {
-        println!(
+        crate::outln!(
             "{}",
             json!({"arch": model.info.arch, "threads": session.threads(), "precision": a.precision,
             "isa": model.isa.suffix(), "input_size": [h, w], "median_ms": median, "min_ms": min, "p90_ms": p90,
@@ -108,7 +108,7 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
             "weight_bytes_packed": model.packed_weight_bytes(), "peak_rss_bytes": rss})
         );
     } else {
-        println!(
+        crate::outln!(
             "{} {}x{} batch 1, {} thread(s), {} kernels, {}",
             model.info.arch,
             h,
@@ -117,15 +117,18 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
             model.isa.suffix(),
             a.precision
         );
-        println!(
+        crate::outln!(
             "  startup   {:.2} ms (read {:.2} ms, build+pack+plan {:.2} ms)",
             (t_read + t_build).as_secs_f64() * 1e3,
             t_read.as_secs_f64() * 1e3,
             t_build.as_secs_f64() * 1e3
         );
-        println!("  latency   median {median:.3} ms, min {min:.3} ms, p90 {p90:.3} ms over {} runs", a.runs);
-        println!("  rate      {:.1} inferences/s, {gmacs:.1} GMAC/s", 1e3 / median);
-        println!(
+        crate::outln!(
+            "  latency   median {median:.3} ms, min {min:.3} ms, p90 {p90:.3} ms over {} runs",
+            a.runs
+        );
+        crate::outln!("  rate      {:.1} inferences/s, {gmacs:.1} GMAC/s", 1e3 / median);
+        crate::outln!(
             "  memory    arena {:.2} MB, packed weights {:.2} MB, peak RSS {}",
             arena_bytes as f64 / 1e6,
             model.packed_weight_bytes() as f64 / 1e6,

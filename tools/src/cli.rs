@@ -248,14 +248,14 @@ fn classify(
                 json!({"image": p, "format": fmt, "class": classes[*best], "index": best, "probabilities": pm})
             })
             .collect();
-        println!(
+        crate::outln!(
             "{}",
             json!({"arch": model.info.arch, "preprocess": norm.name(), "input_size": [h, w], "results": items})
         );
     } else {
         for (p, _, best, probs) in &results {
             let parts: Vec<String> = classes.iter().zip(probs).map(|(c, v)| format!("{c}={v:.4}")).collect();
-            println!("{p}: {} ({:.4})  {}", classes[*best], probs[*best], parts.join(" "));
+            crate::outln!("{p}: {} ({:.4})  {}", classes[*best], probs[*best], parts.join(" "));
         }
     }
     Ok(())
@@ -277,7 +277,7 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
                 "params": l.params, "macs": l.macs, "residual": l.residual})
             })
             .collect();
-        println!(
+        crate::outln!(
             "{}",
             json!({"arch": i.arch, "classes": i.classes, "params": i.params,
             "params_with_bn_stats": i.params + i.bn_running_stats, "macs": macs, "input_size": [h, w],
@@ -286,29 +286,39 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
         );
         return Ok(());
     }
-    println!("architecture      {}", i.arch);
-    println!("classes           {}", i.classes.join(", "));
-    println!("parameters        {} (PyTorch count)", group(i.params));
-    println!("  with BN stats   {} (Keras count: + running mean/var)", group(i.params + i.bn_running_stats));
-    println!("MACs              {} at {h}x{w}", group(macs));
-    println!(
+    crate::outln!("architecture      {}", i.arch);
+    crate::outln!("classes           {}", i.classes.join(", "));
+    crate::outln!("parameters        {} (PyTorch count)", group(i.params));
+    crate::outln!(
+        "  with BN stats   {} (Keras count: + running mean/var)",
+        group(i.params + i.bn_running_stats)
+    );
+    crate::outln!("MACs              {} at {h}x{w}", group(macs));
+    crate::outln!(
         "weight bytes      {} in file, {} packed f32 in memory",
         group(i.file_weight_bytes),
         group(model.packed_weight_bytes() as u64)
     );
-    println!("batch-norm eps    {}", i.bn_eps);
-    println!("preprocess        {}", i.normalization.name());
-    println!("kernels           {}", model.isa.suffix());
-    println!();
-    println!(
+    crate::outln!("batch-norm eps    {}", i.bn_eps);
+    crate::outln!("preprocess        {}", i.normalization.name());
+    crate::outln!("kernels           {}", model.isa.suffix());
+    crate::outln!();
+    crate::outln!(
         "{:<28} {:<16} {:>6} {:>6} {:>16} {:>16} {:>10} {:>14}",
-        "layer", "kind", "kernel", "stride", "input HxWxC", "output HxWxC", "params", "MACs"
+        "layer",
+        "kind",
+        "kernel",
+        "stride",
+        "input HxWxC",
+        "output HxWxC",
+        "params",
+        "MACs"
     );
     for l in &layers {
         let k = l.kernel.map_or("-".into(), |(a, b)| format!("{a}x{b}"));
         let s = l.stride.map_or("-".into(), |(a, _)| a.to_string());
         let kind = if l.residual { format!("{}+res", l.kind) } else { l.kind.to_string() };
-        println!(
+        crate::outln!(
             "{:<28} {:<16} {:>6} {:>6} {:>16} {:>16} {:>10} {:>14}",
             l.name,
             kind,

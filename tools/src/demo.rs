@@ -38,8 +38,8 @@ pub fn run(threads: usize) -> Result<(), CliError> {
     let per_run = t1.elapsed().as_secs_f64() * 1e3 / runs as f64;
     let max_ref = expected.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     let max_diff = y.data().iter().zip(&expected).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-    println!("stairnet demo: {} on {}", model.info.arch, weights.display());
-    println!(
+    crate::outln!("stairnet demo: {} on {}", model.info.arch, weights.display());
+    crate::outln!(
         "  input {:?}, {} thread(s), {} kernels, startup {:.1} ms",
         x.shape(),
         session.threads(),
@@ -48,12 +48,12 @@ pub fn run(threads: usize) -> Result<(), CliError> {
     );
     for (b, row) in y.data().chunks(model.num_classes()).enumerate() {
         let best = row.iter().enumerate().fold(0, |bi, (i, v)| if *v > row[bi] { i } else { bi });
-        println!("  image {b}: logits {row:?} -> {}", model.info.classes[best]);
+        crate::outln!("  image {b}: logits {row:?} -> {}", model.info.classes[best]);
     }
-    println!("  PyTorch reference  {expected:?}");
+    crate::outln!("  PyTorch reference  {expected:?}");
     let rel = max_diff / max_ref.max(f32::MIN_POSITIVE);
-    println!("  max |ours - reference| = {max_diff:.3e} ({rel:.3e} of max|reference|; tolerance 1e-4)");
-    println!("  mean latency {per_run:.2} ms over {runs} runs");
+    crate::outln!("  max |ours - reference| = {max_diff:.3e} ({rel:.3e} of max|reference|; tolerance 1e-4)");
+    crate::outln!("  mean latency {per_run:.2} ms over {runs} runs");
     if rel > 1e-4 {
         return Err(CliError(format!(
             "demo output differs from the reference by {rel:.3e} of max|reference|"
