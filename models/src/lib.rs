@@ -2,6 +2,7 @@
 #![warn(missing_docs)]
 
 pub mod mobilenetv2;
+pub mod mobilevit;
 
 use stairnet_engine::weight_file::WeightFile;
 use stairnet_engine::{Error, Model};
@@ -31,6 +32,9 @@ pub const ARCHITECTURES: &[&str] = &[
     "mobilenetv2_075",
     "mobilenetv2_140",
     "mobilenet_v2",
+    "mobilevit_xxs",
+    "mobilevit_xs",
+    "mobilevit_s",
 ];
 
 /// The architecture to use: `arch` if given, else the file's `arch` metadata.
@@ -50,6 +54,7 @@ pub fn build(arch: Option<&str>, file: &WeightFile, opts: &BuildOptions) -> Resu
             mobilenetv2::build(file, name, mobilenetv2::Layout::Timm, isa)
         }
         "mobilenet_v2" => mobilenetv2::build(file, name, mobilenetv2::Layout::Torchvision, isa),
+        "mobilevit_xxs" | "mobilevit_xs" | "mobilevit_s" => mobilevit::build(file, name, isa),
         _ => Err(Error::UnknownArch { name: name.to_string(), known: ARCHITECTURES.to_vec() }),
     }
 }
