@@ -1,6 +1,7 @@
 //! stairnet architectures: graph builders that turn a weight file into a [`Model`].
 #![warn(missing_docs)]
 
+pub mod mobilenetv1;
 pub mod mobilenetv2;
 pub mod mobilevit;
 
@@ -32,6 +33,7 @@ pub const ARCHITECTURES: &[&str] = &[
     "mobilenetv2_075",
     "mobilenetv2_140",
     "mobilenet_v2",
+    "mobilenetv1_025",
     "mobilevit_xxs",
     "mobilevit_xs",
     "mobilevit_s",
@@ -54,6 +56,7 @@ pub fn build(arch: Option<&str>, file: &WeightFile, opts: &BuildOptions) -> Resu
             mobilenetv2::build(file, name, mobilenetv2::Layout::Timm, isa)
         }
         "mobilenet_v2" => mobilenetv2::build(file, name, mobilenetv2::Layout::Torchvision, isa),
+        "mobilenetv1_025" => mobilenetv1::build(file, name, isa),
         "mobilevit_xxs" | "mobilevit_xs" | "mobilevit_s" => mobilevit::build(file, name, isa),
         _ => Err(Error::UnknownArch { name: name.to_string(), known: ARCHITECTURES.to_vec() }),
     }

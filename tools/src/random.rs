@@ -22,9 +22,10 @@ impl Rng {
 pub fn random_weights(arch: &str, seed: u64) -> Result<WeightFile, CliError> {
     let shapes = match arch {
         "mobilenetv2_100" => stairnet::models::mobilenetv2::timm_state_dict_shapes(4),
+        "mobilenetv1_025" => stairnet::models::mobilenetv1::timm_state_dict_shapes(4),
         _ => {
             return Err(CliError(format!(
-                "no random weights for `{arch}`: pass --weights (random weights exist for mobilenetv2_100)"
+                "no random weights for `{arch}`: pass --weights (random weights exist for mobilenetv2_100, mobilenetv1_025)"
             )))
         }
     };
