@@ -17,6 +17,7 @@ FIXTURES="$(cd "$HERE/../.." && pwd)/tests/fixtures"
 # touches its own case directories and its own entries of DIR/cases.json.
 SCRIPTS=(
   make_mobilenetv2.py
+  make_mobilenetv1.py
 )
 
 if [[ ! -x "$PY" ]]; then
