@@ -323,9 +323,9 @@ impl Plan {
                 Op::Attention { heads } => {
                     let d = x.c / 3;
                     let hd = if *heads > 0 { d / heads } else { 0 };
-                    if x.c % 3 != 0
+                    if !x.c.is_multiple_of(3)
                         || hd == 0
-                        || d % heads != 0
+                        || !d.is_multiple_of(*heads)
                         || hd > stairnet_ops::f32::attention::MAX_HEAD_DIM
                     {
                         return Err(bad_config(format!(
@@ -335,7 +335,7 @@ impl Plan {
                     }
                     let n = x.h * x.w;
                     attn_macs = 2 * (x.n * n * n * d) as u64;
-                    scratch_len = d * n * x.n;
+                    scratch_len = stairnet_ops::f32::attention::scratch_len(n, d, *heads) * x.n;
                     (
                         StepGeom::Attention { seqs: x.n, n, d, heads: *heads },
                         Shape { n: x.n, h: x.h, w: x.w, c: d },

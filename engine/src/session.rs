@@ -375,7 +375,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
     let (xs, os) = (step.in_shape, step.out_shape);
     let post = |c: &crate::graph::Conv, o: &mut [f32]| {
         if c.silu {
-            silu::silu_inplace(o);
+            silu::silu_inplace_isa(model.isa, o);
         }
     };
     match (&node.op, step.geom) {
@@ -438,18 +438,21 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
             });
         }
         (Op::Attention { .. }, StepGeom::Attention { seqs, n, d, heads }) => {
-            // k transposed once per sequence, then query rows in parallel.
-            for_rows(pool, threads, seqs, d * n, 1, scratch, |r, kt| {
+            // k (transposed) and v copied once per sequence, then query rows in parallel.
+            let per_seq = attention::scratch_len(n, d, heads);
+            for_rows(pool, threads, seqs, per_seq, 1, scratch, |r, sc| {
                 for (i, seq) in r.enumerate() {
-                    attention::transpose_k(n, d, &x[seq * n * 3 * d..], &mut kt[i * d * n..(i + 1) * d * n]);
+                    let qkv = &x[seq * n * 3 * d..(seq + 1) * n * 3 * d];
+                    attention::prepare(n, d, heads, qkv, &mut sc[i * per_seq..(i + 1) * per_seq]);
                 }
             });
-            let kt: &[f32] = scratch;
+            let sc: &[f32] = scratch;
             for_rows(pool, threads, seqs * n, d, 1, out, |rows, o| {
                 for_images(rows, n, |seq, r, off| {
                     let o = &mut o[off * d..(off + r.len()) * d];
                     let qkv = &x[seq * n * 3 * d..(seq + 1) * n * 3 * d];
-                    attention::attend(n, d, heads, qkv, &kt[seq * d * n..(seq + 1) * d * n], o, r);
+                    let sc = &sc[seq * per_seq..(seq + 1) * per_seq];
+                    attention::attend_isa(model.isa, n, d, heads, qkv, sc, o, r);
                 });
             });
         }

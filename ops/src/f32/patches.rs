@@ -9,7 +9,7 @@
 /// # Panics
 /// If `h` or `w` is odd or a slice is too short (planner bugs).
 pub fn unfold_2x2(n: usize, h: usize, w: usize, c: usize, x: &[f32], tokens: &mut [f32]) {
-    assert!(h % 2 == 0 && w % 2 == 0, "unfold_2x2: odd map");
+    assert!(h.is_multiple_of(2) && w.is_multiple_of(2), "unfold_2x2: odd map");
     assert!(x.len() >= n * h * w * c && tokens.len() >= n * h * w * c, "unfold_2x2: slice too short");
     let (nh, nw) = (h / 2, w / 2);
     for b in 0..n {
@@ -30,7 +30,7 @@ pub fn unfold_2x2(n: usize, h: usize, w: usize, c: usize, x: &[f32], tokens: &mu
 /// # Panics
 /// As [`unfold_2x2`].
 pub fn fold_2x2(n: usize, h: usize, w: usize, c: usize, tokens: &[f32], x: &mut [f32]) {
-    assert!(h % 2 == 0 && w % 2 == 0, "fold_2x2: odd map");
+    assert!(h.is_multiple_of(2) && w.is_multiple_of(2), "fold_2x2: odd map");
     assert!(x.len() >= n * h * w * c && tokens.len() >= n * h * w * c, "fold_2x2: slice too short");
     let (nh, nw) = (h / 2, w / 2);
     for b in 0..n {

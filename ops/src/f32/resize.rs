@@ -16,7 +16,16 @@ fn taps(dst: usize, n_in: usize, n_out: usize) -> (usize, usize, f32, f32) {
 /// # Panics
 /// If a dimension is 0 or a slice is too short (planner bugs).
 #[allow(clippy::too_many_arguments)]
-pub fn resize_bilinear(n: usize, h: usize, w: usize, c: usize, x: &[f32], oh: usize, ow: usize, out: &mut [f32]) {
+pub fn resize_bilinear(
+    n: usize,
+    h: usize,
+    w: usize,
+    c: usize,
+    x: &[f32],
+    oh: usize,
+    ow: usize,
+    out: &mut [f32],
+) {
     assert!(h > 0 && w > 0 && oh > 0 && ow > 0, "resize_bilinear: empty map");
     assert!(x.len() >= n * h * w * c && out.len() >= n * oh * ow * c, "resize_bilinear: slice too short");
     for b in 0..n {
