@@ -68,6 +68,13 @@ fn check_case(case: &str, weights: &str, isa: Isa) {
     let node_refs: Vec<&str> = nodes.iter().map(|s| s.as_str()).collect();
     let mut session = model.session(SessionOptions { threads: 2, ..Default::default() }).unwrap();
     let (y, taps) = session.run_capture(&x, &node_refs).unwrap();
+    // The production path (fused blocks, arena reuse) gives the same bits as the layer-by-layer
+    // capture run.
+    let y_run = session.run(&x).unwrap();
+    assert!(
+        y_run.data().iter().zip(y.data()).all(|(a, b)| a.to_bits() == b.to_bits()),
+        "{case}: fused run differs from the layer-by-layer run"
+    );
 
     let expected = io.get("output").unwrap();
     assert_eq!(y.shape(), &expected.shape[..], "{case}: output shape");

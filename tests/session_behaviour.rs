@@ -174,3 +174,30 @@ fn same_input_twice_is_bit_identical_and_plans_are_reused_across_sizes() {
     let ya2 = s.run(&a).unwrap();
     assert_eq!(ya.data(), ya2.data());
 }
+
+#[test]
+fn fused_blocks_give_the_same_bits_as_layer_by_layer() {
+    let m = model();
+    for (threads, (n, h, w)) in
+        [(1, (1, 224, 224)), (2, (1, 224, 224)), (2, (2, 97, 131)), (3, (1, 64, 200)), (1, (3, 33, 47))]
+    {
+        let x = input(n, h, w, (h * w) as u64);
+        let fused = m.session(SessionOptions { threads, ..Default::default() }).unwrap().run(&x).unwrap();
+        let plain = m
+            .session(SessionOptions { threads, no_fusion: true, ..Default::default() })
+            .unwrap()
+            .run(&x)
+            .unwrap();
+        let same = fused.data().iter().zip(plain.data()).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "{threads} threads, {n}x{h}x{w}: {:?} vs {:?}", fused.data(), plain.data());
+    }
+    // The fused plan really fuses (so this test compares two different paths).
+    let mut s = m.session(SessionOptions { threads: 1, ..Default::default() }).unwrap();
+    let plan = s.prepare(1, 224, 224).unwrap();
+    let fused = plan
+        .steps
+        .iter()
+        .filter(|st| matches!(st.geom, stairnet::engine::plan::StepGeom::FusedIr(_)))
+        .count();
+    assert_eq!(fused, 16, "MobileNetV2 has 16 expand-depthwise-project blocks");
+}

@@ -74,7 +74,32 @@ pub enum StepGeom {
     },
     /// Data movement defined by the input and output shapes (unfold, fold, resize, concat).
     Map,
+    /// Expand (1x1) → depthwise → project (1x1) run band by band in scratch.
+    FusedIr(FusedIr),
 }
+
+/// A fused inverted-residual block: the expanded and depthwise tensors never leave a band
+/// of scratch (sized for L2), instead of going through memory whole.
+#[derive(Clone, Copy, Debug)]
+pub struct FusedIr {
+    /// Node of the 1x1 expansion.
+    pub expand: usize,
+    /// Node of the depthwise convolution.
+    pub dw: usize,
+    /// Node of the 1x1 projection.
+    pub project: usize,
+    /// The depthwise geometry over a whole image.
+    pub dw_shape: DwShape,
+    /// Output rows per band.
+    pub band: usize,
+    /// Parallel segments (each with its own scratch and carried-over rows).
+    pub segments: usize,
+    /// Scratch floats per segment.
+    pub per_segment: usize,
+}
+
+/// Bytes of expanded rows a band aims for (the 2 MB L2 also holds the two weight matrices).
+const FUSED_BAND_BYTES: usize = 384 * 1024;
 
 /// One step of a plan.
 #[derive(Clone, Debug)]
@@ -194,6 +219,12 @@ impl Plan {
             }
         }
         last_use[graph.output.0] = usize::MAX;
+        // A block that may be fused reads its input until its projection has written the
+        // output, so the input must stay live that long.
+        for i in fusion_candidates(graph) {
+            let x = graph.nodes[i].inputs[0];
+            last_use[x.0] = last_use[x.0].max(i + 2);
+        }
 
         let mut arena = Arena { free: Vec::new(), len: 0 };
         let mut ranges: Vec<Option<Range<usize>>> = vec![None; graph.num_values];
@@ -431,8 +462,116 @@ impl Plan {
         self.steps.iter().map(|s| s.macs).sum()
     }
 
+    /// Fuses expand → depthwise → project chains whose intermediate values have no other
+    /// reader, for a session running `threads` threads. With several threads a block is
+    /// fused only when its map has at least 16 output rows per thread (each segment
+    /// recomputes the expanded rows it shares with its neighbour).
+    pub fn fused(mut self, graph: &Graph, threads: usize) -> Plan {
+        let candidates = fusion_candidates(graph);
+        let mut steps = Vec::with_capacity(self.steps.len());
+        let mut scratch_needed = 0usize;
+        let mut fused_at = Vec::new();
+        let mut i = 0;
+        while i < self.steps.len() {
+            // Steps map one to one onto nodes until the first fusion.
+            let fusable = i + 2 < self.steps.len()
+                && candidates.contains(&self.steps[i].node)
+                && self.steps[i + 1].node == self.steps[i].node + 1
+                && self.steps[i + 2].node == self.steps[i].node + 2;
+            let dw_shape = match self.steps.get(i + 1).map(|s| s.geom) {
+                Some(StepGeom::Depthwise(d)) if fusable => Some(d),
+                _ => None,
+            };
+            let rows = dw_shape.map_or(0, |d| d.oh * self.steps[i].in_shape.n);
+            match dw_shape {
+                Some(d) if threads <= 1 || rows >= 16 * threads => {
+                    let segments = threads.max(1);
+                    let band_in = FUSED_BAND_BYTES / (4 * d.w * d.c * d.sh).max(1);
+                    let band = band_in.clamp(1, d.oh);
+                    let e_rows = (band - 1) * d.sh + d.kh;
+                    let per_segment = (e_rows * d.w * d.c + band * d.ow * d.c).div_ceil(ALIGN) * ALIGN;
+                    scratch_needed = scratch_needed.max(per_segment * segments);
+                    let (a, c) = (&self.steps[i], &self.steps[i + 2]);
+                    let mut inputs = vec![a.inputs[0].clone()];
+                    inputs.extend(c.inputs.get(1).cloned());
+                    fused_at.push(steps.len());
+                    steps.push(Step {
+                        node: c.node,
+                        geom: StepGeom::FusedIr(FusedIr {
+                            expand: a.node,
+                            dw: self.steps[i + 1].node,
+                            project: c.node,
+                            dw_shape: d,
+                            band,
+                            segments,
+                            per_segment,
+                        }),
+                        inputs,
+                        output: c.output.clone(),
+                        in_shape: a.in_shape,
+                        out_shape: c.out_shape,
+                        macs: a.macs + self.steps[i + 1].macs + c.macs,
+                        attn_macs: 0,
+                        scratch: 0..0,
+                    });
+                    i += 3;
+                }
+                _ => {
+                    steps.push(self.steps[i].clone());
+                    i += 1;
+                }
+            }
+        }
+        // One scratch region after everything else, shared by the fused steps (they run one
+        // after the other).
+        let start = self.arena_len.div_ceil(ALIGN) * ALIGN;
+        for &k in &fused_at {
+            steps[k].scratch = start..start + scratch_needed;
+        }
+        if scratch_needed > 0 {
+            self.arena_len = start + scratch_needed;
+        }
+        self.steps = steps;
+        self
+    }
+
     /// Multiply-accumulates of attention matrix products in one run.
     pub fn attention_macs(&self) -> u64 {
         self.steps.iter().map(|s| s.attn_macs).sum()
     }
+}
+
+/// Start nodes of expand (1x1) → depthwise → project (1x1) chains whose intermediate values
+/// have no other reader and are not the graph output.
+pub fn fusion_candidates(graph: &Graph) -> Vec<usize> {
+    let mut readers = vec![0usize; graph.num_values];
+    for node in &graph.nodes {
+        for v in &node.inputs {
+            readers[v.0] += 1;
+        }
+    }
+    let conv = |i: usize| match &graph.nodes[i].op {
+        Op::Conv(c) if !c.silu => Some(c),
+        _ => None,
+    };
+    let pointwise =
+        |i: usize| conv(i).is_some_and(|c| matches!(c.weights, crate::graph::ConvWeights::Pointwise(_)));
+    let depthwise =
+        |i: usize| conv(i).is_some_and(|c| matches!(c.weights, crate::graph::ConvWeights::Depthwise(_)));
+    (0..graph.nodes.len().saturating_sub(2))
+        .filter(|&i| {
+            let (na, nb, nc) = (&graph.nodes[i], &graph.nodes[i + 1], &graph.nodes[i + 2]);
+            pointwise(i)
+                && depthwise(i + 1)
+                && pointwise(i + 2)
+                && na.inputs.len() == 1
+                && nb.inputs.len() == 1
+                && nb.inputs[0] == na.output
+                && nc.inputs[0] == nb.output
+                && readers[na.output.0] == 1
+                && readers[nb.output.0] == 1
+                && na.output != graph.output
+                && nb.output != graph.output
+        })
+        .collect()
 }

@@ -28,6 +28,9 @@ pub struct SessionOptions {
     pub threads: usize,
     /// NaN / infinity policy.
     pub non_finite: NonFinitePolicy,
+    /// Run every layer on its own instead of fusing expand → depthwise → project chains
+    /// (for comparisons; results are bit-identical either way).
+    pub no_fusion: bool,
 }
 
 /// A session: owns its arena and plan; one inference at a time (`&mut self`).
@@ -86,7 +89,10 @@ impl Session {
     pub fn prepare(&mut self, n: usize, h: usize, w: usize) -> Result<&Plan, Error> {
         let fits = matches!(&self.plan, Some(p) if p.input_shape.n == n && p.input_shape.h == h && p.input_shape.w == w);
         if !fits {
-            let plan = self.model.plan(n, h, w)?;
+            let mut plan = self.model.plan(n, h, w)?;
+            if !self.opts.no_fusion {
+                plan = plan.fused(&self.model.graph, if self.pool.is_some() { self.threads } else { 1 });
+            }
             if self.arena.len() < plan.arena_len {
                 self.arena.resize(plan.arena_len, 0.0);
             }
@@ -136,11 +142,10 @@ impl Session {
             })?;
             wanted.push(idx);
         }
-        self.prepare(n, h, w)?;
-        let Some(plan) = self.plan.take() else {
-            return Err(Error::InvalidConfig { key: "plan".into(), reason: "no plan".into() });
-        };
-        let arena = &mut self.arena[..plan.arena_len];
+        // Unfused, in its own arena: every node's output exists once.
+        let plan = self.model.plan(n, h, w)?;
+        let mut arena_buf = vec![0.0f32; plan.arena_len];
+        let arena = &mut arena_buf[..];
         nchw_to_nhwc(input.data(), plan.input_shape, &mut arena[plan.input.clone()]);
         let mut captured: Vec<Option<Tensor>> = vec![None; wanted.len()];
         for step in &plan.steps {
@@ -163,7 +168,6 @@ impl Session {
         }
         let classes = plan.output_shape.image_len();
         let out = arena[plan.output.start..plan.output.start + n * classes].to_vec();
-        self.plan = Some(plan);
         let taps = captured.into_iter().map(|t| t.unwrap_or_else(|| Tensor::zeros(vec![0]))).collect();
         Ok((Tensor::new(vec![n, classes], out)?, taps))
     }
@@ -464,9 +468,107 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
                 patches::concat_channels(xs.n * xs.h * xs.w, x, xs.c, b, os.c - xs.c, out);
             }
         }
+        (Op::Conv(_), StepGeom::FusedIr(f)) => run_fused(model, &f, xs, out, x, res, scratch, pool),
         // The planner pairs every op with its geometry; other pairs cannot occur.
         _ => {}
     }
+}
+
+/// Runs a fused expand → depthwise → project block: each of `f.segments` contiguous parts
+/// of the output rows is computed band by band, expanded rows carried over between bands, so
+/// every expanded value of a segment is computed once.
+#[allow(clippy::too_many_arguments)]
+fn run_fused(
+    model: &Model,
+    f: &crate::plan::FusedIr,
+    xs: Shape,
+    out: &mut [f32],
+    x: &[f32],
+    res: Option<&[f32]>,
+    scratch: &mut [f32],
+    pool: Option<&rayon::ThreadPool>,
+) {
+    let conv = |i: usize| match &model.graph.nodes[i].op {
+        Op::Conv(c) => Some(c),
+        _ => None,
+    };
+    let (Some(ex), Some(dw), Some(pr)) = (conv(f.expand), conv(f.dw), conv(f.project)) else { return };
+    let (ConvWeights::Pointwise(b1), ConvWeights::Depthwise(w2), ConvWeights::Pointwise(b3)) =
+        (&ex.weights, &dw.weights, &pr.weights)
+    else {
+        return;
+    };
+    let s = f.dw_shape;
+    let (cin, e, cout) = (ex.cin, ex.cout, pr.cout);
+    let rows_total = xs.n * s.oh;
+    let row_len = s.ow * cout;
+    let chunk = rows_total.div_ceil(f.segments.max(1)).max(1);
+    let segment = |seg: usize, o: &mut [f32], sc: &mut [f32]| {
+        let start = seg * chunk;
+        let rows = start..start + o.len() / row_len;
+        let (ebuf, dbuf) = sc.split_at_mut(((f.band - 1) * s.sh + s.kh) * s.w * e);
+        for_images(rows, s.oh, |img, r, off| {
+            let x_img = &x[img * s.h * s.w * cin..(img + 1) * s.h * s.w * cin];
+            let res_img = res.map(|rr| &rr[img * s.oh * row_len..(img + 1) * s.oh * row_len]);
+            // Input rows held in `ebuf`: [ha, hb).
+            let (mut ha, mut hb) = (0usize, 0usize);
+            let mut oy0 = r.start;
+            while oy0 < r.end {
+                let oy1 = (oy0 + f.band).min(r.end);
+                let a = (oy0 * s.sh).saturating_sub(s.pad.top);
+                let b = ((oy1 - 1) * s.sh + s.kh).saturating_sub(s.pad.top).min(s.h);
+                let first_new = if a >= ha && a < hb {
+                    ebuf.copy_within((a - ha) * s.w * e..(hb - ha) * s.w * e, 0);
+                    hb
+                } else {
+                    a
+                };
+                if b > first_new {
+                    let epi = gemm::Epilogue { bias: Some(&ex.bias), residual: None, act: ex.act };
+                    let dst = &mut ebuf[(first_new - a) * s.w * e..(b - a) * s.w * e];
+                    let src = &x_img[first_new * s.w * cin..b * s.w * cin];
+                    gemm::gemm((b - first_new) * s.w, src, cin, b1, dst, e, &epi);
+                }
+                (ha, hb) = (a, b);
+                let band_rows = oy1 - oy0;
+                let top = (a + s.pad.top) - oy0 * s.sh;
+                let bottom = ((band_rows - 1) * s.sh + s.kh).saturating_sub(b - a + top);
+                let bs = dwconv::DwShape {
+                    h: b - a,
+                    pad: stairnet_ops::Pad4 { top, bottom, ..s.pad },
+                    oh: band_rows,
+                    ..s
+                };
+                let d = &mut dbuf[..band_rows * s.ow * e];
+                dwconv::dwconv(&bs, &ebuf[..(b - a) * s.w * e], w2, &dw.bias, dw.act, d, 0..band_rows);
+                let epi = gemm::Epilogue {
+                    bias: Some(&pr.bias),
+                    residual: res_img.map(|rr| (&rr[oy0 * row_len..oy1 * row_len], cout)),
+                    act: pr.act,
+                };
+                let o = &mut out_rows(o, off, r.start, oy0, oy1, row_len)[..];
+                gemm::gemm(band_rows * s.ow, d, e, b3, o, cout, &epi);
+                oy0 = oy1;
+            }
+        });
+    };
+    let out = &mut out[..rows_total * row_len];
+    match pool {
+        Some(p) if f.segments > 1 => p.install(|| {
+            out.par_chunks_mut(chunk * row_len)
+                .zip(scratch.par_chunks_mut(f.per_segment))
+                .enumerate()
+                .for_each(|(seg, (o, sc))| segment(seg, o, sc))
+        }),
+        _ => segment(0, out, &mut scratch[..f.per_segment]),
+    }
+}
+
+/// The part of a segment's output chunk holding output rows `oy0..oy1` of the image whose
+/// rows `r_start..` start at row `off` of the chunk.
+fn out_rows(o: &mut [f32], off: usize, r_start: usize, oy0: usize, oy1: usize, row_len: usize) -> &mut [f32] {
+    let first = off + (oy0 - r_start);
+    &mut o[first * row_len..(first + oy1 - oy0) * row_len]
 }
 
 /// Splits a range of global output rows (image-major, `oh` rows per image) into

@@ -42,6 +42,9 @@ pub struct BenchArgs {
     /// Also print time per layer (median over the timed runs) and per op kind.
     #[arg(long)]
     profile: bool,
+    /// Run every layer on its own (no fused expand-depthwise-project blocks).
+    #[arg(long)]
+    no_fusion: bool,
 }
 
 /// Peak resident memory of this process in bytes (Linux `VmHWM`), if known.
@@ -70,7 +73,8 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     let model = Arc::new(models::build(a.arch.as_deref(), &file, &opts)?);
     drop(file);
     let (h, w) = a.input_size.map_or(model.info.default_input, |s| (s, s));
-    let mut session = model.session(SessionOptions { threads: a.threads, ..Default::default() })?;
+    let mut session =
+        model.session(SessionOptions { threads: a.threads, no_fusion: a.no_fusion, ..Default::default() })?;
     let plan = session.prepare(1, h, w)?;
     let (arena_bytes, macs) = (plan.arena_len * 4, plan.macs());
     let t_build = t1.elapsed();

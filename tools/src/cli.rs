@@ -198,7 +198,8 @@ fn run(args: &ModelArgs, input: &Path, output: &Path, allow_non_finite: bool) ->
     let model = load_model(args)?;
     let x = read_input(input)?;
     let non_finite = if allow_non_finite { NonFinitePolicy::Propagate } else { NonFinitePolicy::Error };
-    let mut session = model.session(SessionOptions { threads: args.threads, non_finite })?;
+    let mut session =
+        model.session(SessionOptions { threads: args.threads, non_finite, ..Default::default() })?;
     let y = session.run(&x)?;
     let mut meta = BTreeMap::new();
     meta.insert("arch".to_string(), model.info.arch.clone());
