@@ -269,6 +269,7 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
     let (h, w) = input_size.map_or(i.default_input, |s| (s, s));
     let layers = model.layers(h, w)?;
     let macs: u64 = layers.iter().map(|l| l.macs).sum();
+    let attn_macs = model.plan(1, h, w)?.attention_macs();
     if json {
         let rows: Vec<_> = layers
             .iter()
@@ -281,7 +282,7 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
         crate::outln!(
             "{}",
             json!({"arch": i.arch, "classes": i.classes, "params": i.params,
-            "params_with_bn_stats": i.params + i.bn_running_stats, "macs": macs, "input_size": [h, w],
+            "params_with_bn_stats": i.params + i.bn_running_stats, "macs": macs, "attention_macs": attn_macs, "input_size": [h, w],
             "weight_bytes_file": i.file_weight_bytes, "weight_bytes_packed": model.packed_weight_bytes(),
             "bn_eps": i.bn_eps, "preprocess": i.normalization.name(), "isa": model.isa.suffix(), "layers": rows})
         );
@@ -294,7 +295,10 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
         "  with BN stats   {} (Keras count: + running mean/var)",
         group(i.params + i.bn_running_stats)
     );
-    crate::outln!("MACs              {} at {h}x{w}", group(macs));
+    crate::outln!("MACs              {} at {h}x{w} (convolutions and linear layers)", group(macs));
+    if attn_macs > 0 {
+        crate::outln!("  attention       {} (q k^T and attention x v)", group(attn_macs));
+    }
     crate::outln!(
         "weight bytes      {} in file, {} packed f32 in memory",
         group(i.file_weight_bytes),
