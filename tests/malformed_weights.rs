@@ -1,7 +1,7 @@
 //! Weight files that are valid safetensors but wrong for the architecture: each must give a
 //! typed error naming the problem, on one line, and never a panic.
 
-#[path = "common_weights.rs"]
+#[path = "common/weights.rs"]
 mod common_weights;
 
 use common_weights::*;

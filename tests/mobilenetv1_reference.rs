@@ -4,7 +4,7 @@
 //! 1e-4 * max|reference|, argmax equal, for every kernel ISA this CPU has; the published
 //! parameter and MAC counts; and weight files that do not fit the architecture.
 
-#[path = "common_weights.rs"]
+#[path = "common/weights.rs"]
 mod common_weights;
 
 use common_weights::{f32_bytes, serialize, values, Entry};

@@ -1,7 +1,7 @@
 //! Session behaviour: no allocation in steady state, identical results for any thread count,
 //! one model shared by several threads, input validation and the NaN policy.
 
-#[path = "common_weights.rs"]
+#[path = "common/weights.rs"]
 mod common_weights;
 
 use common_weights::*;
