@@ -64,6 +64,8 @@ else
 fi
 
 cmdline="tools/peers/run.sh"
-for a in "${orig[@]}"; do cmdline+=" $(printf '%q' "$a")"; done
+for a in "${orig[@]}"; do
+    if [[ $a =~ ^[A-Za-z0-9_./=,:@%+-]+$ ]]; then cmdline+=" $a"; else cmdline+=" $(printf '%q' "$a")"; fi
+done
 export STAIRNET_PEER_CMDLINE=$cmdline
 exec "$py" "$here/compare.py" --stairnet "$bin" --commit "$commit" "${pass[@]}"
