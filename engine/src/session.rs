@@ -190,7 +190,8 @@ impl Session {
                 let t = std::time::Instant::now();
                 run_step(model, step, arena, pool, threads);
                 let node = &model.graph.nodes[step.node];
-                let kind = if matches!(step.geom, StepGeom::FusedIr(_)) { "fused_ir" } else { node.op.kind() };
+                let kind =
+                    if matches!(step.geom, StepGeom::FusedIr(_)) { "fused_ir" } else { node.op.kind() };
                 times.push((node.name.clone(), kind, t.elapsed().as_secs_f64()));
             }
         };
