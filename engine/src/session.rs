@@ -63,7 +63,12 @@ impl Session {
             opts.threads
         };
         let pool = if threads > 1 {
-            Some(rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| {
+            // Every worker runs with FTZ/DAZ (the numeric policy of `stairnet_ops::fpenv`); the
+            // pool belongs to this session, so the bits never leak to other code.
+            let builder = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .start_handler(|_| stairnet_ops::fpenv::init_worker_thread());
+            Some(builder.build().map_err(|e| {
                 Error::InvalidConfig {
                     key: "threads".into(),
                     reason: format!("cannot start thread pool: {e}"),
@@ -148,6 +153,7 @@ impl Session {
         let arena = &mut arena_buf[..];
         nchw_to_nhwc(input.data(), plan.input_shape, &mut arena[plan.input.clone()]);
         let mut captured: Vec<Option<Tensor>> = vec![None; wanted.len()];
+        let _ftz = stairnet_ops::fpenv::DenormalGuard::new();
         for step in &plan.steps {
             run_step(&self.model, step, arena, self.pool.as_ref(), self.threads);
             for (slot, &idx) in captured.iter_mut().zip(&wanted) {
@@ -195,10 +201,12 @@ impl Session {
                 times.push((node.name.clone(), kind, t.elapsed().as_secs_f64()));
             }
         };
+        let ftz = stairnet_ops::fpenv::DenormalGuard::new();
         match pool {
             Some(p) => p.install(|| run_all(arena)),
             None => run_all(arena),
         }
+        drop(ftz);
         self.plan = Some(plan);
         Ok(times)
     }
@@ -253,10 +261,12 @@ impl Session {
                 run_step(model, step, arena, pool, threads);
             }
         };
+        let ftz = stairnet_ops::fpenv::DenormalGuard::new();
         match pool {
             Some(p) => p.install(|| run_all(arena)),
             None => run_all(arena),
         }
+        drop(ftz);
         out.copy_from_slice(&arena[plan.output.start..plan.output.start + n * classes]);
         if self.opts.non_finite == NonFinitePolicy::Error {
             if let Some(index) = out.iter().position(|v| !v.is_finite()) {

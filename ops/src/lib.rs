@@ -8,6 +8,7 @@
 
 pub mod act;
 pub mod f32;
+pub mod fpenv;
 pub mod isa;
 pub mod pad;
 
