@@ -551,9 +551,12 @@ pub fn fusion_candidates(graph: &Graph) -> Vec<usize> {
         }
     }
     let conv = |i: usize| match &graph.nodes[i].op {
-        Op::Conv(c) if !c.silu => Some(c),
+        Op::Conv(c) => Some(c),
         _ => None,
     };
+    // SiLU after the expansion and the depthwise step is applied inside the band; the
+    // projection's epilogue has no SiLU slot.
+    let plain = |i: usize| conv(i).is_some_and(|c| !c.silu);
     let pointwise =
         |i: usize| conv(i).is_some_and(|c| matches!(c.weights, crate::graph::ConvWeights::Pointwise(_)));
     let depthwise =
@@ -564,6 +567,7 @@ pub fn fusion_candidates(graph: &Graph) -> Vec<usize> {
             pointwise(i)
                 && depthwise(i + 1)
                 && pointwise(i + 2)
+                && plain(i + 2)
                 && na.inputs.len() == 1
                 && nb.inputs.len() == 1
                 && nb.inputs[0] == na.output

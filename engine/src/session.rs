@@ -68,11 +68,9 @@ impl Session {
             let builder = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .start_handler(|_| stairnet_ops::fpenv::init_worker_thread());
-            Some(builder.build().map_err(|e| {
-                Error::InvalidConfig {
-                    key: "threads".into(),
-                    reason: format!("cannot start thread pool: {e}"),
-                }
+            Some(builder.build().map_err(|e| Error::InvalidConfig {
+                key: "threads".into(),
+                reason: format!("cannot start thread pool: {e}"),
             })?)
         } else {
             None
@@ -540,6 +538,9 @@ fn run_fused(
                     let dst = &mut ebuf[(first_new - a) * s.w * e..(b - a) * s.w * e];
                     let src = &x_img[first_new * s.w * cin..b * s.w * cin];
                     gemm::gemm((b - first_new) * s.w, src, cin, b1, dst, e, &epi);
+                    if ex.silu {
+                        silu::silu_inplace_isa(model.isa, dst);
+                    }
                 }
                 (ha, hb) = (a, b);
                 let band_rows = oy1 - oy0;
@@ -553,6 +554,9 @@ fn run_fused(
                 };
                 let d = &mut dbuf[..band_rows * s.ow * e];
                 dwconv::dwconv(&bs, &ebuf[..(b - a) * s.w * e], w2, &dw.bias, dw.act, d, 0..band_rows);
+                if dw.silu {
+                    silu::silu_inplace_isa(model.isa, d);
+                }
                 let epi = gemm::Epilogue {
                     bias: Some(&pr.bias),
                     residual: res_img.map(|rr| (&rr[oy0 * row_len..oy1 * row_len], cout)),

@@ -382,15 +382,19 @@ unsafe fn attend_avx512(
                     }
                     m[b] = new_m;
                 }
-                for jj in 0..valid {
-                    let v = &vp[(h * n + j0 + jj) * hp..][..hp];
-                    for c in 0..chunks {
-                        // SAFETY: v holds hp = chunks * 16 floats.
-                        let vc = _mm512_loadu_ps(v.as_ptr().add(c * LANES));
-                        for b in 0..QUERY_BLOCK {
-                            acc[b][c] = _mm512_fmadd_ps(_mm512_set1_ps(p[b][jj]), vc, acc[b][c]);
-                        }
+                // Lane chunk outer, keys inner: the 4 accumulators stay in registers.
+                let vblock = &vp[(h * n + j0) * hp..(h * n + j0 + valid) * hp];
+                for c in 0..chunks {
+                    let (mut a0, mut a1, mut a2, mut a3) = (acc[0][c], acc[1][c], acc[2][c], acc[3][c]);
+                    for jj in 0..valid {
+                        // SAFETY: vblock holds `valid` rows of hp = chunks * 16 floats.
+                        let vc = _mm512_loadu_ps(vblock.as_ptr().add(jj * hp + c * LANES));
+                        a0 = _mm512_fmadd_ps(_mm512_set1_ps(p[0][jj]), vc, a0);
+                        a1 = _mm512_fmadd_ps(_mm512_set1_ps(p[1][jj]), vc, a1);
+                        a2 = _mm512_fmadd_ps(_mm512_set1_ps(p[2][jj]), vc, a2);
+                        a3 = _mm512_fmadd_ps(_mm512_set1_ps(p[3][jj]), vc, a3);
                     }
+                    (acc[0][c], acc[1][c], acc[2][c], acc[3][c]) = (a0, a1, a2, a3);
                 }
             }
             for b in 0..qb {

@@ -58,20 +58,81 @@ fn silu_blocked(x: &mut [f32]) {
     }
 }
 
+/// AVX2 body: 8 lanes per step, polynomial `exp`, exact division.
+///
 /// # Safety
 /// The CPU must support AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn silu_avx2(x: &mut [f32]) {
-    silu_blocked(x)
+    use std::arch::x86_64::*;
+    let mut chunks = x.chunks_exact_mut(8);
+    for c in &mut chunks {
+        // SAFETY: c holds exactly 8 floats.
+        let v = _mm256_loadu_ps(c.as_ptr());
+        let t = _mm256_min_ps(
+            _mm256_max_ps(_mm256_sub_ps(_mm256_setzero_ps(), v), _mm256_set1_ps(-87.0)),
+            _mm256_set1_ps(88.0),
+        );
+        let magic = _mm256_set1_ps(12_582_912.0);
+        let k = _mm256_fmadd_ps(t, _mm256_set1_ps(std::f32::consts::LOG2_E), magic);
+        let nf = _mm256_sub_ps(k, magic);
+        let ni = _mm256_sub_epi32(_mm256_castps_si256(k), _mm256_castps_si256(magic));
+        let r = _mm256_fnmadd_ps(nf, _mm256_set1_ps(0.693_145_75), t);
+        let r = _mm256_fnmadd_ps(nf, _mm256_set1_ps(1.428_606_8e-6), r);
+        let mut p = _mm256_set1_ps(1.0 / 720.0);
+        for coef in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(coef));
+        }
+        let e = _mm256_mul_ps(
+            p,
+            _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(ni, _mm256_set1_epi32(127)), 23)),
+        );
+        let y = _mm256_div_ps(v, _mm256_add_ps(_mm256_set1_ps(1.0), e));
+        // x = -inf: -inf / finite; SiLU(-inf) is -0.
+        let neg_inf = _mm256_cmp_ps::<_CMP_EQ_OQ>(v, _mm256_set1_ps(f32::NEG_INFINITY));
+        let y = _mm256_blendv_ps(y, _mm256_set1_ps(-0.0), neg_inf);
+        _mm256_storeu_ps(c.as_mut_ptr(), y);
+    }
+    silu_blocked(chunks.into_remainder());
 }
 
+/// AVX-512 body: 16 lanes per step, polynomial `exp`, exact division.
+///
 /// # Safety
 /// The CPU must support AVX-512 F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn silu_avx512(x: &mut [f32]) {
-    silu_blocked(x)
+    use std::arch::x86_64::*;
+    let mut chunks = x.chunks_exact_mut(16);
+    for c in &mut chunks {
+        // SAFETY: c holds exactly 16 floats.
+        let v = _mm512_loadu_ps(c.as_ptr());
+        let t = _mm512_min_ps(
+            _mm512_max_ps(_mm512_sub_ps(_mm512_setzero_ps(), v), _mm512_set1_ps(-87.0)),
+            _mm512_set1_ps(88.0),
+        );
+        let magic = _mm512_set1_ps(12_582_912.0);
+        let k = _mm512_fmadd_ps(t, _mm512_set1_ps(std::f32::consts::LOG2_E), magic);
+        let nf = _mm512_sub_ps(k, magic);
+        let ni = _mm512_sub_epi32(_mm512_castps_si512(k), _mm512_castps_si512(magic));
+        let r = _mm512_fnmadd_ps(nf, _mm512_set1_ps(0.693_145_75), t);
+        let r = _mm512_fnmadd_ps(nf, _mm512_set1_ps(1.428_606_8e-6), r);
+        let mut p = _mm512_set1_ps(1.0 / 720.0);
+        for coef in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(coef));
+        }
+        let e = _mm512_mul_ps(
+            p,
+            _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_add_epi32(ni, _mm512_set1_epi32(127)), 23)),
+        );
+        let y = _mm512_div_ps(v, _mm512_add_ps(_mm512_set1_ps(1.0), e));
+        let neg_inf = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(v, _mm512_set1_ps(f32::NEG_INFINITY));
+        let y = _mm512_mask_mov_ps(y, neg_inf, _mm512_set1_ps(-0.0));
+        _mm512_storeu_ps(c.as_mut_ptr(), y);
+    }
+    silu_blocked(chunks.into_remainder());
 }
 
 /// [`silu_inplace`] with the variant for `isa` (capped at what the CPU supports); above
