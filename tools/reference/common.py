@@ -224,6 +224,25 @@ def make_images(seed: int, n: int, h: int, w: int) -> torch.Tensor:
     return ((x - mean) / std).to(torch.float32).contiguous()
 
 
+def make_images_zero_one(seed: int, n: int, h: int, w: int) -> torch.Tensor:
+    """The same images as `make_images(seed, n, h, w)`, scaled x/255 only ("zero_one").
+
+    f32 NCHW in [0, 1], every value q/255 for an integer q in 0..255 (MobileViT's
+    and MoViNet's preprocessing: no mean/std). The 8-bit codes are recovered from
+    `make_images` by undoing the normalisation in float64 and rounding (checked
+    to be within 1e-3 of an integer), so the pixels are exactly those of the
+    ImageNet-normalised variant and `make_images` itself is unchanged.
+    """
+    x = make_images(seed, n, h, w).double()
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float64).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float64).view(1, 3, 1, 1)
+    q = (x * std + mean) * 255.0
+    codes = torch.round(q)
+    if float((q - codes).abs().max()) > 1e-3 or float(codes.min()) < 0 or float(codes.max()) > 255:
+        raise RuntimeError("make_images_zero_one: could not recover the 8-bit codes")
+    return (codes.to(torch.float32) / 255.0).contiguous()
+
+
 # --------------------------------------------------------------------------- init / BN
 def kaiming_fan_out_(w: torch.Tensor, groups: int, g: torch.Generator, gain: float = 1.0) -> None:
     """normal(0, gain*sqrt(2/fan_out)), fan_out = out/groups * prod(kernel) (TF/timm init)."""

@@ -18,6 +18,7 @@ FIXTURES="$(cd "$HERE/../.." && pwd)/tests/fixtures"
 SCRIPTS=(
   make_mobilenetv2.py
   make_mobilenetv1.py
+  make_mobilevit.py
 )
 
 if [[ ! -x "$PY" ]]; then
@@ -47,6 +48,8 @@ done
 # Independent numpy-only re-implementation re-checks every file just written.
 echo "== check_fixtures.py" >&2
 "$PY" "$HERE/check_fixtures.py" --fixtures "$out"
+echo "== check_mobilevit.py" >&2
+"$PY" "$HERE/check_mobilevit.py" --fixtures "$out"
 
 if [[ "$mode" == "--check" ]]; then
   status=0
