@@ -5,7 +5,7 @@
 //! Also: SplitMix64 known answers, the hand-written f16 rounding against the `half` crate,
 //! and the parameter counts of the three variants' shape lists.
 
-#[path = "common_splitmix.rs"]
+#[path = "common/splitmix.rs"]
 mod common_splitmix;
 
 use common_splitmix::*;

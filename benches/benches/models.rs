@@ -47,10 +47,9 @@ fn bench_model(c: &mut Criterion, case: &str, size: usize, variants: &[(usize, b
 fn models(c: &mut Criterion) {
     bench_model(c, "mnv2_timm_w100_224_f16", 224, &[(1, false), (1, true), (2, false), (2, true)]);
     bench_model(c, "mnv1_timm_w025_96_f16", 96, &[(1, false), (1, true), (2, false)]);
-    if Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/mvit_xxs_256_f16").is_dir() {
-        bench_model(c, "mvit_xxs_256_f16", 256, &[(1, false), (2, false)]);
-        bench_model(c, "mvit_xxs_256_f16", 224, &[(1, false)]);
-    }
+    bench_model(c, "mvit_xxs_256_f16", 256, &[(1, false), (2, false)]);
+    bench_model(c, "mvit_xxs_256_f16", 224, &[(1, false)]);
+    bench_model(c, "mvit_xs_64_f16", 256, &[(1, false), (2, false)]);
 }
 
 criterion_group!(benches, models);

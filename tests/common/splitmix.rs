@@ -2,7 +2,7 @@
 //! of `tools/reference/make_mobilevit.py` (`generate_splitmix_weights`). The fixture
 //! `tests/fixtures/mvit_s_64_gen` stores only the input, the reference output and some
 //! activations; its weights are these (9.9 MB even in F16 would not fit the fixture budget).
-//! Include with `#[path = "common_splitmix.rs"] mod common_splitmix;`. std only.
+//! Include with `#[path = "common/splitmix.rs"] mod common_splitmix;`. std only.
 //!
 //! The rule (also in `tests/fixtures/mvit_s_64_gen/generator.txt`, with per-tensor checksums):
 //! * tensors: the timm state_dict in its order **without** `num_batches_tracked` (tensor index
