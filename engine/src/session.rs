@@ -448,7 +448,8 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
         (Op::LayerNorm(l), StepGeom::Rows { rows }) => {
             let c = xs.c;
             for_rows(pool, threads, rows, c, 1, out, |r, o| {
-                layernorm::layer_norm(r.len(), c, &x[r.start * c..r.end * c], &l.gamma, &l.beta, l.eps, o);
+                let xr = &x[r.start * c..r.end * c];
+                layernorm::layer_norm_isa(model.isa, r.len(), c, xr, &l.gamma, &l.beta, l.eps, o);
             });
         }
         (Op::Attention { .. }, StepGeom::Attention { seqs, n, d, heads }) => {

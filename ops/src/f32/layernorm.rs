@@ -24,9 +24,114 @@ pub fn layer_norm(rows: usize, c: usize, x: &[f32], gamma: &[f32], beta: &[f32],
     }
 }
 
+/// Lanes of the partial sums of the fast variants.
+const LANES: usize = 8;
+
+/// The fast body: the same two-pass f64 statistics, summed in 8 interleaved partial sums (so
+/// the loops vectorise), then the normalisation in f32.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)]
+fn layer_norm_lanes(
+    rows: usize,
+    c: usize,
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+    out: &mut [f32],
+) {
+    for (xr, or) in x[..rows * c].chunks_exact(c).zip(out[..rows * c].chunks_exact_mut(c)) {
+        let mut s = [0.0f64; LANES];
+        let mut chunks = xr.chunks_exact(LANES);
+        for ch in &mut chunks {
+            for l in 0..LANES {
+                s[l] += ch[l] as f64;
+            }
+        }
+        let mut sum: f64 = s.iter().sum();
+        sum += chunks.remainder().iter().map(|&v| v as f64).sum::<f64>();
+        let mean = sum / c as f64;
+        let mut q = [0.0f64; LANES];
+        let mut chunks = xr.chunks_exact(LANES);
+        for ch in &mut chunks {
+            for l in 0..LANES {
+                let d = ch[l] as f64 - mean;
+                q[l] += d * d;
+            }
+        }
+        let mut sq: f64 = q.iter().sum();
+        sq += chunks.remainder().iter().map(|&v| (v as f64 - mean) * (v as f64 - mean)).sum::<f64>();
+        let inv = (1.0 / (sq / c as f64 + eps as f64).sqrt()) as f32;
+        let m = mean as f32;
+        for j in 0..c {
+            or[j] = (xr[j] - m) * inv * gamma[j] + beta[j];
+        }
+    }
+}
+
+/// # Safety
+/// The CPU must support AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn layer_norm_avx2(rows: usize, c: usize, x: &[f32], g: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
+    layer_norm_lanes(rows, c, x, g, b, eps, out)
+}
+
+/// # Safety
+/// The CPU must support AVX-512 F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn layer_norm_avx512(
+    rows: usize,
+    c: usize,
+    x: &[f32],
+    g: &[f32],
+    b: &[f32],
+    eps: f32,
+    out: &mut [f32],
+) {
+    layer_norm_lanes(rows, c, x, g, b, eps, out)
+}
+
+/// [`layer_norm`] with the variant for `isa` (capped at what the CPU supports): the same f64
+/// statistics summed in another order, the normalisation in f32 (within a few ulp).
+///
+/// # Panics
+/// As [`layer_norm`].
+#[allow(clippy::too_many_arguments)]
+pub fn layer_norm_isa(
+    isa: crate::Isa,
+    rows: usize,
+    c: usize,
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+    out: &mut [f32],
+) {
+    use crate::Isa;
+    assert!(x.len() >= rows * c && out.len() >= rows * c, "layer_norm: slice too short");
+    assert!(gamma.len() >= c && beta.len() >= c, "layer_norm: parameters too short");
+    if c == 0 {
+        return;
+    }
+    match isa.min(Isa::detect()) {
+        Isa::Scalar => layer_norm(rows, c, x, gamma, beta, eps, out),
+        Isa::Wide => layer_norm_lanes(rows, c, x, gamma, beta, eps, out),
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: Isa::detect() reported AVX2 and FMA.
+        Isa::Avx2 => unsafe { layer_norm_avx2(rows, c, x, gamma, beta, eps, out) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: Isa::detect() reported AVX-512 F with FMA.
+        Isa::Avx512 => unsafe { layer_norm_avx512(rows, c, x, gamma, beta, eps, out) },
+        #[cfg(not(target_arch = "x86_64"))]
+        _ => layer_norm_lanes(rows, c, x, gamma, beta, eps, out),
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::layer_norm;
+    use super::{layer_norm, layer_norm_isa};
 
     #[test]
     fn normalises_a_row() {
@@ -47,5 +152,34 @@ mod tests {
         let mut out = [0.0; 2];
         layer_norm(1, 2, &[3e38, -3e38], &[1.0; 2], &[0.0; 2], 1e-5, &mut out);
         assert!((out[0] - 1.0).abs() < 1e-6 && (out[1] + 1.0).abs() < 1e-6, "{out:?}");
+    }
+
+    #[test]
+    fn fast_variants_match_the_reference() {
+        use crate::Isa;
+        let mut ran = 0;
+        for isa in [Isa::Scalar, Isa::Wide, Isa::Avx2, Isa::Avx512] {
+            if !isa.is_supported() {
+                continue;
+            }
+            ran += 1;
+            for &(rows, c) in &[(1, 1), (3, 7), (5, 8), (4, 9), (16, 64), (7, 96), (2, 240), (1, 1023)] {
+                let x: Vec<f32> =
+                    (0..rows * c).map(|i| ((i * 7919 % 1000) as f32 - 500.0) * 0.013 + 3.0).collect();
+                let g: Vec<f32> = (0..c).map(|j| 0.5 + j as f32 * 0.01).collect();
+                let b: Vec<f32> = (0..c).map(|j| j as f32 * -0.003).collect();
+                let mut r = vec![f32::NAN; rows * c];
+                let mut o = vec![f32::NAN; rows * c];
+                layer_norm(rows, c, &x, &g, &b, 1e-5, &mut r);
+                layer_norm_isa(isa, rows, c, &x, &g, &b, 1e-5, &mut o);
+                for (a, e) in o.iter().zip(&r) {
+                    assert!(
+                        (a - e).abs() <= 8.0 * f32::EPSILON * e.abs().max(1.0),
+                        "{isa:?} {rows}x{c}: {a} vs {e}"
+                    );
+                }
+            }
+        }
+        assert!(ran >= 2);
     }
 }
