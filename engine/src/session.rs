@@ -353,11 +353,18 @@ fn split_io<'a>(
     Io { out: o, scratch: sc, x, second }
 }
 
+/// Rows per GEMM chunk are a multiple of this (a multiple of every GEMM variant's tile
+/// height: 6, 8, 12), so chunks do not end in partial tiles.
+const GEMM_ROW_ALIGN: usize = 24;
+
 /// Calls `f(rows, out_chunk)` over disjoint chunks of `rows` rows of `row_len` values,
-/// in parallel when a pool exists. Chunks are multiples of `align` rows.
+/// in parallel when a pool exists: about `per_thread` chunks per thread, each a multiple of
+/// `align` rows.
+#[allow(clippy::too_many_arguments)]
 fn for_rows<F>(
     pool: Option<&rayon::ThreadPool>,
     threads: usize,
+    per_thread: usize,
     rows: usize,
     row_len: usize,
     align: usize,
@@ -369,7 +376,7 @@ fn for_rows<F>(
     let out = &mut out[..rows * row_len];
     match pool {
         Some(pool) if rows > align => {
-            let tasks = threads * 4;
+            let tasks = threads * per_thread;
             let chunk = rows.div_ceil(tasks).div_ceil(align) * align;
             // Inside `pool.install` (see `execute`), so this runs on the pool's workers.
             pool.install(|| {
@@ -397,7 +404,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
             let ConvWeights::Pointwise(b) = &c.weights else { return };
             let k = c.cin;
             let nn = c.cout;
-            for_rows(pool, threads, m, nn, 8, out, |rows, o| {
+            for_rows(pool, threads, 1, m, nn, GEMM_ROW_ALIGN, out, |rows, o| {
                 let epi = gemm::Epilogue {
                     bias: Some(&c.bias),
                     residual: res.map(|r| (&r[rows.start * nn..rows.end * nn], nn)),
@@ -410,7 +417,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
         (Op::Conv(c), StepGeom::Depthwise(s)) => {
             let ConvWeights::Depthwise(wt) = &c.weights else { return };
             let row_len = s.ow * s.c;
-            for_rows(pool, threads, xs.n * s.oh, row_len, 1, out, |rows, o| {
+            for_rows(pool, threads, 2, xs.n * s.oh, row_len, 1, out, |rows, o| {
                 for_images(rows, s.oh, |img, r, off| {
                     let input = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
                     let o = &mut o[off * row_len..(off + r.len()) * row_len];
@@ -422,7 +429,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
         (Op::Conv(c), StepGeom::Conv(s)) => {
             let ConvWeights::General(wt) = &c.weights else { return };
             let row_len = s.ow * s.cout;
-            for_rows(pool, threads, xs.n * s.oh, row_len, 1, out, |rows, o| {
+            for_rows(pool, threads, 2, xs.n * s.oh, row_len, 1, out, |rows, o| {
                 for_images(rows, s.oh, |img, r, off| {
                     let input = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
                     let o = &mut o[off * row_len..(off + r.len()) * row_len];
@@ -447,7 +454,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
         }
         (Op::LayerNorm(l), StepGeom::Rows { rows }) => {
             let c = xs.c;
-            for_rows(pool, threads, rows, c, 1, out, |r, o| {
+            for_rows(pool, threads, 2, rows, c, 1, out, |r, o| {
                 let xr = &x[r.start * c..r.end * c];
                 layernorm::layer_norm_isa(model.isa, r.len(), c, xr, &l.gamma, &l.beta, l.eps, o);
             });
@@ -455,14 +462,14 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
         (Op::Attention { .. }, StepGeom::Attention { seqs, n, d, heads }) => {
             // k (transposed) and v copied once per sequence, then query rows in parallel.
             let per_seq = attention::scratch_len(n, d, heads);
-            for_rows(pool, threads, seqs, per_seq, 1, scratch, |r, sc| {
+            for_rows(pool, threads, 2, seqs, per_seq, 1, scratch, |r, sc| {
                 for (i, seq) in r.enumerate() {
                     let qkv = &x[seq * n * 3 * d..(seq + 1) * n * 3 * d];
                     attention::prepare(n, d, heads, qkv, &mut sc[i * per_seq..(i + 1) * per_seq]);
                 }
             });
             let sc: &[f32] = scratch;
-            for_rows(pool, threads, seqs * n, d, 1, out, |rows, o| {
+            for_rows(pool, threads, 2, seqs * n, d, 1, out, |rows, o| {
                 for_images(rows, n, |seq, r, off| {
                     let o = &mut o[off * d..(off + r.len()) * d];
                     let qkv = &x[seq * n * 3 * d..(seq + 1) * n * 3 * d];
