@@ -199,5 +199,5 @@ fn fused_blocks_give_the_same_bits_as_layer_by_layer() {
         .iter()
         .filter(|st| matches!(st.geom, stairnet::engine::plan::StepGeom::FusedIr(_)))
         .count();
-    assert_eq!(fused, 16, "MobileNetV2 has 16 expand-depthwise-project blocks");
+    assert_eq!(fused, 17, "MobileNetV2: the stem with block 0, and 16 expand-depthwise-project blocks");
 }

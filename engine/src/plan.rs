@@ -82,8 +82,10 @@ pub enum StepGeom {
 /// of scratch (sized for L2), instead of going through memory whole.
 #[derive(Clone, Copy, Debug)]
 pub struct FusedIr {
-    /// Node of the 1x1 expansion.
+    /// Node of the first convolution: a 1x1 expansion, or a dense convolution (the stem).
     pub expand: usize,
+    /// Geometry of the first convolution when it is a dense convolution (`None`: 1x1).
+    pub expand_conv: Option<ConvShape>,
     /// Node of the depthwise convolution.
     pub dw: usize,
     /// Node of the 1x1 projection.
@@ -499,6 +501,10 @@ impl Plan {
                         node: c.node,
                         geom: StepGeom::FusedIr(FusedIr {
                             expand: a.node,
+                            expand_conv: match a.geom {
+                                StepGeom::Conv(cs) => Some(cs),
+                                _ => None,
+                            },
                             dw: self.steps[i + 1].node,
                             project: c.node,
                             dw_shape: d,
@@ -557,6 +563,11 @@ pub fn fusion_candidates(graph: &Graph) -> Vec<usize> {
     // SiLU after the expansion and the depthwise step is applied inside the band; the
     // projection's epilogue has no SiLU slot.
     let plain = |i: usize| conv(i).is_some_and(|c| !c.silu);
+    // A dense (non-grouped) convolution such as the stem can feed the band too: its kernel
+    // computes any range of output rows from the whole input image.
+    let dense = |i: usize| {
+        conv(i).is_some_and(|c| matches!(c.weights, crate::graph::ConvWeights::General(_)) && c.groups == 1)
+    };
     let pointwise =
         |i: usize| conv(i).is_some_and(|c| matches!(c.weights, crate::graph::ConvWeights::Pointwise(_)));
     let depthwise =
@@ -564,7 +575,7 @@ pub fn fusion_candidates(graph: &Graph) -> Vec<usize> {
     (0..graph.nodes.len().saturating_sub(2))
         .filter(|&i| {
             let (na, nb, nc) = (&graph.nodes[i], &graph.nodes[i + 1], &graph.nodes[i + 2]);
-            pointwise(i)
+            (pointwise(i) || dense(i))
                 && depthwise(i + 1)
                 && pointwise(i + 2)
                 && plain(i + 2)

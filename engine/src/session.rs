@@ -511,9 +511,7 @@ fn run_fused(
         _ => None,
     };
     let (Some(ex), Some(dw), Some(pr)) = (conv(f.expand), conv(f.dw), conv(f.project)) else { return };
-    let (ConvWeights::Pointwise(b1), ConvWeights::Depthwise(w2), ConvWeights::Pointwise(b3)) =
-        (&ex.weights, &dw.weights, &pr.weights)
-    else {
+    let (ConvWeights::Depthwise(w2), ConvWeights::Pointwise(b3)) = (&dw.weights, &pr.weights) else {
         return;
     };
     let s = f.dw_shape;
@@ -526,7 +524,7 @@ fn run_fused(
         let rows = start..start + o.len() / row_len;
         let (ebuf, dbuf) = sc.split_at_mut(((f.band - 1) * s.sh + s.kh) * s.w * e);
         for_images(rows, s.oh, |img, r, off| {
-            let x_img = &x[img * s.h * s.w * cin..(img + 1) * s.h * s.w * cin];
+            let x_img = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
             let res_img = res.map(|rr| &rr[img * s.oh * row_len..(img + 1) * s.oh * row_len]);
             // Input rows held in `ebuf`: [ha, hb).
             let (mut ha, mut hb) = (0usize, 0usize);
@@ -542,10 +540,18 @@ fn run_fused(
                     a
                 };
                 if b > first_new {
-                    let epi = gemm::Epilogue { bias: Some(&ex.bias), residual: None, act: ex.act };
                     let dst = &mut ebuf[(first_new - a) * s.w * e..(b - a) * s.w * e];
-                    let src = &x_img[first_new * s.w * cin..b * s.w * cin];
-                    gemm::gemm((b - first_new) * s.w, src, cin, b1, dst, e, &epi);
+                    match (&ex.weights, f.expand_conv) {
+                        (ConvWeights::Pointwise(b1), None) => {
+                            let epi = gemm::Epilogue { bias: Some(&ex.bias), residual: None, act: ex.act };
+                            let src = &x_img[first_new * s.w * cin..b * s.w * cin];
+                            gemm::gemm((b - first_new) * s.w, src, cin, b1, dst, e, &epi);
+                        }
+                        (ConvWeights::General(wc), Some(cs)) => {
+                            conv::conv2d(&cs, x_img, wc, &ex.bias, ex.act, dst, first_new..b);
+                        }
+                        _ => return,
+                    }
                     if ex.silu {
                         silu::silu_inplace_isa(model.isa, dst);
                     }
