@@ -233,9 +233,19 @@ fn gemm_k_zero_writes_bias_and_residual() {
 
 #[test]
 fn gemm_mobilenet_shapes() {
-    for (m, k, n) in
-        [(97, 24, 144), (97, 144, 24), (49, 160, 960), (49, 960, 160), (49, 320, 1280), (101, 16, 96)]
-    {
+    // 256 / 257 rows straddle the switch between the panel-outer and row-tile-outer loop orders
+    // of the SIMD driver; k = 520 splits K into two blocks.
+    for (m, k, n) in [
+        (97, 24, 144),
+        (97, 144, 24),
+        (49, 160, 960),
+        (49, 960, 160),
+        (49, 320, 1280),
+        (101, 16, 96),
+        (256, 520, 40),
+        (257, 520, 40),
+        (448, 16, 96),
+    ] {
         let c = Case {
             m,
             k,

@@ -159,7 +159,8 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
         }
         let mut bp = t.b;
         let mut ap = t.a;
-        for _ in 0..t.kc {
+        // One K step: NV panel loads, MR broadcasts, MR * NV FMAs.
+        let mut step = |bp: &mut *const f32, ap: &mut *const f32| {
             let mut bv = [_mm512_setzero_ps(); NV];
             for (v, x) in bv.iter_mut().enumerate() {
                 *x = _mm512_loadu_ps(bp.add(v * 16));
@@ -170,8 +171,20 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
                     *x = _mm512_fmadd_ps(av, bv[v], *x);
                 }
             }
-            bp = bp.add(NV * 16);
-            ap = ap.add(1);
+            *bp = bp.add(NV * 16);
+            *ap = ap.add(1);
+        };
+        // The first pf_lines steps also prefetch one line each (a separate loop, so that the
+        // common no-prefetch loop carries no extra branch).
+        let pf_lines = t.pf_lines.min(t.kc);
+        let mut pf = t.pf;
+        for _ in 0..pf_lines {
+            _mm_prefetch::<_MM_HINT_T0>(pf as *const i8);
+            pf = pf.wrapping_add(16);
+            step(&mut bp, &mut ap);
+        }
+        for _ in pf_lines..t.kc {
+            step(&mut bp, &mut ap);
         }
         if !t.last {
             for (i, row) in acc.iter().enumerate() {

@@ -341,6 +341,10 @@ struct TileArgs {
     /// Clamp bounds of the activation.
     lo: f32,
     hi: f32,
+    /// Software prefetch: `pf_lines` cache lines (16 values apart) from `pf`, one per K step
+    /// (kernels may ignore it). Only a hint: the lines need not be valid memory.
+    pf: *const f32,
+    pf_lines: usize,
 }
 
 /// One register tile of `rows <= mr` rows over a panel of `w` columns.
@@ -358,7 +362,28 @@ struct Geom {
     kc: usize,
 }
 
+/// Rows of the row tile `t` when `m` rows are cut into `tiles = m.div_ceil(mr)` tiles of
+/// balanced height (the first `m % tiles` tiles are one row taller): `(first row, rows)`.
+///
+/// Balancing instead of `mr, mr, ..., rest` avoids a 1-to-4-row tail tile, which is bound by the
+/// FMA latency of its few accumulators (m = 49 at MR = 12: 10+10+10+10+9 instead of 4x12+1).
+/// The tile height never changes an element's arithmetic, so results stay split-independent.
+#[inline]
+fn row_tile(m: usize, tiles: usize, t: usize) -> (usize, usize) {
+    let (base, extra) = (m / tiles, m % tiles);
+    (t * base + t.min(extra), base + usize::from(t < extra))
+}
+
+/// At most this many rows of `A` use the panel-outer loop order (see [`drive`]).
+const SMALL_M: usize = 256;
+
 /// The loop nest shared by the SIMD variants; see the module docs.
+///
+/// When `m <= SMALL_M` (the 7x7 and 14x14 layers), the panel loop is outside the row-tile
+/// loop instead: each `KC`-row slice of a `B` panel is fetched once and reused by all row tiles
+/// while it is in L1, and `A` (at most `SMALL_M x KC`, 512 KiB) stays in L2. With the row-tile
+/// loop outside, the first row tile streams the whole (cold, in a model run) `B` block at full
+/// FMA speed and stalls on memory, which costs most at `m = 49` (5 row tiles).
 ///
 /// # Safety
 /// The preconditions of [`GemmFn`] for a variant with geometry `g` and tile `tile`.
@@ -379,50 +404,81 @@ unsafe fn drive(
         return;
     }
     let (lo, hi) = epi.act.bounds();
+    let nblocks = k.div_ceil(g.kc).max(1);
+    let tiles = m.div_ceil(g.mr);
+    let (ap, bp, cp) = (a.as_ptr(), b.packed().as_ptr(), c.as_mut_ptr());
+    let ldr = r_ld(epi);
+    // One register tile at rows i0..i0 + rows, panel j0 (width w), K block blk.
+    let run = |i0: usize, rows: usize, j0: usize, w: usize, blk: usize, pf: (*const f32, usize)| {
+        let p0 = blk * g.kc;
+        let kc = g.kc.min(k - p0.min(k));
+        // SAFETY: i0 + rows <= m and p0 + kc <= k keep A inside `a` (check_args); the panel at
+        // j0 holds k rows of w values from k * j0 (packed_len checked by the caller); C, bias and
+        // residual are addressed at (i0, j0) for ncols = min(w, n - j0) columns, inside the
+        // slices check_args validated. The tile function's ISA is supported (caller).
+        unsafe {
+            let t = TileArgs {
+                kc,
+                a: ap.add(i0 * lda + p0),
+                lda,
+                b: bp.add(k * j0 + p0 * w),
+                c: cp.add(i0 * ldc + j0),
+                ldc,
+                ncols: w.min(n - j0),
+                first: blk == 0,
+                last: blk + 1 == nblocks,
+                bias: epi.bias.map_or(std::ptr::null(), |s| s.as_ptr().add(j0)),
+                res: epi.residual.map_or(std::ptr::null(), |(r, _)| r.as_ptr().add(i0 * ldr + j0)),
+                ldr,
+                lo,
+                hi,
+                pf: pf.0,
+                pf_lines: pf.1,
+            };
+            tile(rows, w, &t);
+        }
+    };
+    if m <= SMALL_M {
+        for blk in 0..nblocks {
+            let mut j0 = 0;
+            while j0 < n {
+                let w = panel_width(n, j0, g.nr, g.half);
+                // The row tiles of this panel prefetch the K block of the next panel, `kc` lines
+                // each (a `kc x w` slice is `kc * w / 16` lines).
+                let p0 = blk * g.kc;
+                let kc = g.kc.min(k - p0.min(k));
+                let j1 = j0 + w;
+                let (next, next_lines) = if j1 < n {
+                    let w1 = panel_width(n, j1, g.nr, g.half);
+                    (bp.wrapping_add(k * j1 + p0 * w1), kc * w1 / 16)
+                } else {
+                    (bp, 0)
+                };
+                for t in 0..tiles {
+                    let (i0, rows) = row_tile(m, tiles, t);
+                    let first = (t * kc).min(next_lines);
+                    let pf = (next.wrapping_add(first * 16), (next_lines - first).min(kc));
+                    run(i0, rows, j0, w, blk, pf);
+                }
+                j0 = j1;
+            }
+        }
+        return;
+    }
     // Keep a KC x NC block of B under ~512 KiB so it stays in L2 while all of M streams by.
     let nc = ((128 * 1024 / k.clamp(1, g.kc)) / g.nr).max(1) * g.nr;
-    let nblocks = k.div_ceil(g.kc).max(1);
-    let (ap, bp, cp) = (a.as_ptr(), b.packed().as_ptr(), c.as_mut_ptr());
     let mut jc = 0;
     while jc < n {
         let jc_end = (jc + nc).min(n);
         for blk in 0..nblocks {
-            let p0 = blk * g.kc;
-            let kc = g.kc.min(k - p0.min(k));
-            let mut i0 = 0;
-            while i0 < m {
-                let rows = g.mr.min(m - i0);
+            for t in 0..tiles {
+                let (i0, rows) = row_tile(m, tiles, t);
                 let mut j0 = jc;
                 while j0 < jc_end {
                     let w = panel_width(n, j0, g.nr, g.half);
-                    // SAFETY: i0 + rows <= m and p0 + kc <= k keep A inside `a` (check_args);
-                    // the panel at j0 holds k rows of w values from k * j0 (packed_len checked);
-                    // C, bias and residual are addressed at (i0, j0) for ncols = min(w, n - j0)
-                    // columns, inside the slices check_args validated.
-                    unsafe {
-                        let t = TileArgs {
-                            kc,
-                            a: ap.add(i0 * lda + p0),
-                            lda,
-                            b: bp.add(k * j0 + p0 * w),
-                            c: cp.add(i0 * ldc + j0),
-                            ldc,
-                            ncols: w.min(n - j0),
-                            first: blk == 0,
-                            last: blk + 1 == nblocks,
-                            bias: epi.bias.map_or(std::ptr::null(), |s| s.as_ptr().add(j0)),
-                            res: epi
-                                .residual
-                                .map_or(std::ptr::null(), |(r, _)| r.as_ptr().add(i0 * r_ld(epi) + j0)),
-                            ldr: r_ld(epi),
-                            lo,
-                            hi,
-                        };
-                        tile(rows, w, &t);
-                    }
+                    run(i0, rows, j0, w, blk, (bp, 0));
                     j0 += w;
                 }
-                i0 += rows;
             }
         }
         jc = jc_end;
