@@ -351,9 +351,12 @@ fn model_seeds() -> Vec<(String, Vec<u8>)> {
         .collect()
 }
 
+/// Named seed files.
+type Seeds = Vec<(String, Vec<u8>)>;
+
 fn main() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("seeds");
-    let groups: Vec<(&str, Vec<(String, Vec<u8>)>)> = vec![
+    let groups: Vec<(&str, Seeds)> = vec![
         (
             "safetensors_load",
             safetensors_seeds().into_iter().chain(input_seeds()).map(|(n, b)| (n.to_string(), b)).collect(),
