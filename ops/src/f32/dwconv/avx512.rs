@@ -23,7 +23,10 @@ const MAX_TAPS: usize = 25;
 /// on 5x5 s1, 19-30 GFLOP/s on 3x3 s2 and on 112x112 layers, which stream from L3/DRAM (4.8 MB
 /// in for 112x112x96). 1.2-1.5x the AVX2 kernel, ~7x `wide`, ~40x scalar. Blocking 4 output
 /// pixels on interior columns (independent FMA chains, shared column loads) took 14x14x384 from
-/// 48 to 33 us.
+/// 48 to 33 us. Then 8-pixel blocks on 3x3 stride 1 and 2- / 1-pixel unchecked blocks for the
+/// interior leftovers (which went through the bounds-checked path before), best-of-25 medians
+/// over 3 interleaved runs: 28x28x192 47 -> 57 GFLOP/s, 7x7x960 30 -> 36, 14x14x576 45 -> 49,
+/// 56x56x144 43 -> 46; 112x112x32 unchanged at 46 (memory-bound: 1.6 MB in, 1.6 MB out).
 pub(super) const VARIANT: DwVariant =
     DwVariant { name: "f32_dwconv_c16_avx512", isa: Isa::Avx512, lanes: L, run };
 
@@ -133,28 +136,34 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                 let mut ox = 0;
                 while ox < s.ow {
                     let ix0 = (ox * sw) as isize - s.pad.left as isize;
-                    if fixed && ox >= ox_lo && ox + PX <= ox_hi {
-                        let mut acc = [_mm512_setzero_ps(); PX];
-                        for ky in 0..KH {
-                            if ky < ky0 || ky >= ky1 {
-                                continue;
-                            }
-                            let rp = ip.add((((iy0 + ky as isize) as usize) * s.w + ix0 as usize) * c + ch);
-                            let mut xs = [_mm512_setzero_ps(); MAX_COLS];
-                            for (q, x) in xs.iter_mut().enumerate().take((PX - 1) * SW + KW) {
-                                *x = ld(mask, rp.add(q * c));
-                            }
-                            for kx in 0..KW {
-                                for (j, a) in acc.iter_mut().enumerate() {
-                                    *a = _mm512_fmadd_ps(xs[j * SW + kx], wv[ky * KW + kx], *a);
-                                }
-                            }
+                    if fixed && ox >= ox_lo {
+                        let rp = ip.add(ix0 as usize * c + ch);
+                        let dst = op.add((ri * s.ow + ox) * c + ch);
+                        let rs = s.w * c;
+                        let blk = BlockArgs { rp, iy0, ky0, ky1, rs, c, dst, mask, bv, lo, hi };
+                        // Eight pixels (eight FMA chains) hide the FMA latency on 3x3 stride 1;
+                        // wider taps or strides fall back to PX (register and column budget).
+                        if KH == 3 && KW == 3 && SW == 1 && ox + 2 * PX <= ox_hi {
+                            block::<KH, KW, SW, { 2 * PX }>(&blk, &wv);
+                            ox += 2 * PX;
+                            continue;
                         }
-                        for (j, a) in acc.iter().enumerate() {
-                            finish(op.add((ri * s.ow + ox + j) * c + ch), mask, *a, bv, lo, hi);
+                        if ox + PX <= ox_hi {
+                            block::<KH, KW, SW, PX>(&blk, &wv);
+                            ox += PX;
+                            continue;
                         }
-                        ox += PX;
-                        continue;
+                        // Interior leftovers: unchecked taps, two chains when possible.
+                        if ox + 2 <= ox_hi {
+                            block::<KH, KW, SW, 2>(&blk, &wv);
+                            ox += 2;
+                            continue;
+                        }
+                        if ox < ox_hi {
+                            block::<KH, KW, SW, 1>(&blk, &wv);
+                            ox += 1;
+                            continue;
+                        }
                     }
                     let mut acc = _mm512_setzero_ps();
                     for ky in ky0..ky1 {
@@ -174,6 +183,62 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                     ox += 1;
                 }
             }
+        }
+    }
+}
+
+/// What [`block`] needs: the input pixel at `(0, ix0)` of the block's first column (`rp`, rows
+/// `rs` apart, the image row of kernel row `ky` is `iy0 + ky`), the valid kernel rows
+/// `ky0..ky1`, the pixel stride `c`, the output pixel `dst`, the lane mask and epilogue values.
+#[cfg(target_arch = "x86_64")]
+struct BlockArgs {
+    rp: *const f32,
+    iy0: isize,
+    ky0: usize,
+    ky1: usize,
+    rs: usize,
+    c: usize,
+    dst: *mut f32,
+    mask: u16,
+    bv: __m512,
+    lo: __m512,
+    hi: __m512,
+}
+
+/// `P` interior output pixels of one channel group (all taps inside the row): `P` independent
+/// FMA chains, each over the in-bounds kernel rows in `(ky, kx)` order, sharing column loads.
+///
+/// # Safety
+/// Every input column `(P - 1) * SW + KW` of the block, in kernel rows `ky0..ky1`, and the `P`
+/// output pixels are valid for the lanes of `mask`; the CPU supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn block<const KH: usize, const KW: usize, const SW: usize, const P: usize>(
+    b: &BlockArgs,
+    wv: &[__m512; MAX_TAPS],
+) {
+    let mut acc = [_mm512_setzero_ps(); P];
+    // SAFETY: forwarded to the caller (rows ky0..ky1 are inside the image, columns inside the
+    // row, masked lanes inside the channel count).
+    unsafe {
+        for ky in 0..KH {
+            if ky < b.ky0 || ky >= b.ky1 {
+                continue;
+            }
+            let rp = b.rp.add(((b.iy0 + ky as isize) as usize) * b.rs);
+            let mut xs = [_mm512_setzero_ps(); MAX_COLS];
+            for (q, x) in xs.iter_mut().enumerate().take((P - 1) * SW + KW) {
+                *x = ld(b.mask, rp.add(q * b.c));
+            }
+            for kx in 0..KW {
+                for (j, a) in acc.iter_mut().enumerate() {
+                    *a = _mm512_fmadd_ps(xs[j * SW + kx], wv[ky * KW + kx], *a);
+                }
+            }
+        }
+        for (j, a) in acc.iter().enumerate() {
+            finish(b.dst.add(j * b.c), b.mask, *a, b.bv, b.lo, b.hi);
         }
     }
 }
