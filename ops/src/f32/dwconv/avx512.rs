@@ -27,6 +27,7 @@ const MAX_TAPS: usize = 25;
 /// interior leftovers (which went through the bounds-checked path before), best-of-25 medians
 /// over 3 interleaved runs: 28x28x192 47 -> 57 GFLOP/s, 7x7x960 30 -> 36, 14x14x576 45 -> 49,
 /// 56x56x144 43 -> 46; 112x112x32 unchanged at 46 (memory-bound: 1.6 MB in, 1.6 MB out).
+/// 6-pixel blocks on 3x3 stride 2: 56x56x144 34 -> 37 GFLOP/s, 28x28x192 38 -> 40.
 pub(super) const VARIANT: DwVariant =
     DwVariant { name: "f32_dwconv_c16_avx512", isa: Isa::Avx512, lanes: L, run };
 
@@ -146,6 +147,12 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                         if KH == 3 && KW == 3 && SW == 1 && ox + 2 * PX <= ox_hi {
                             block::<KH, KW, SW, { 2 * PX }>(&blk, &wv);
                             ox += 2 * PX;
+                            continue;
+                        }
+                        // Six pixels at 3x3 stride 2: 13 input columns, 6 chains.
+                        if KH == 3 && KW == 3 && SW == 2 && ox + 6 <= ox_hi {
+                            block::<KH, KW, SW, 6>(&blk, &wv);
+                            ox += 6;
                             continue;
                         }
                         if ox + PX <= ox_hi {
