@@ -23,6 +23,17 @@ const KC: usize = 512;
 /// 130 at m=3136 k=24 n=144, 104 at m=12544 k=32 n=16; 1.6x the AVX2 6x16 kernel, ~5x `wide`,
 /// and 3-6% ahead of the 8x32 tile on every shape but m=12544 k=16 n=96. Aligning the packed
 /// panels to 64 bytes was worth 5-10% (no cache-line-split loads).
+///
+/// Later changes, GFLOP/s as the median of 3 interleaved best-of-25 runs (`B` hot / `B` cold, the
+/// latter cycling through 24 copies of the weights as in a model run):
+/// - balanced row tiles and the panel-outer loop order for `m <= 256` (see `drive`), with the
+///   row tiles of a panel prefetching the next panel: m=49 k=320 n=1280 155 -> 158 hot,
+///   106 -> 141-147 cold; m=49 k=960 n=320 153 -> 158 hot, 113 -> 149 cold; m=49 k=160 n=960
+///   126 -> 160 cold.
+/// - A rows addressed as base + index (one pointer per row, hoisted; one index increment per K
+///   step instead of a chain of row-address adds): +2-8% on most shapes, e.g. m=3136 k=24
+///   n=144 124 -> 128 hot / 133 -> 143 cold, m=196 k=384 n=64 167 -> 175, m=448 k=16 n=96
+///   122 -> 128.
 pub(super) const VARIANT_12X32: GemmVariant = GemmVariant {
     name: "f32_gemm_12x32_avx512",
     isa: Isa::Avx512,
@@ -158,21 +169,32 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
             }
         }
         let mut bp = t.b;
-        let mut ap = t.a;
+        // A rows through one base pointer per three rows (row 3j + r at base j + r * lda).
+        // Written this way, LLVM keeps every row address in a register and steps one shared
+        // index per K step, instead of recomputing the rows with a chain of additions that
+        // compete with the FMAs for ports (+2-8%, see VARIANT_12X32).
+        let mut ap = [t.a; 4];
+        for (j, p) in ap.iter_mut().enumerate() {
+            if 3 * j < MR {
+                *p = t.a.add(3 * j * t.lda);
+            }
+        }
         // One K step: NV panel loads, MR broadcasts, MR * NV FMAs.
-        let mut step = |bp: &mut *const f32, ap: &mut *const f32| {
+        let mut step = |bp: &mut *const f32, ap: &mut [*const f32; 4]| {
             let mut bv = [_mm512_setzero_ps(); NV];
             for (v, x) in bv.iter_mut().enumerate() {
                 *x = _mm512_loadu_ps(bp.add(v * 16));
             }
             for (i, row) in acc.iter_mut().enumerate() {
-                let av = _mm512_set1_ps(*ap.add(i * t.lda));
+                let av = _mm512_set1_ps(*ap[i / 3].add((i % 3) * t.lda));
                 for (v, x) in row.iter_mut().enumerate() {
                     *x = _mm512_fmadd_ps(av, bv[v], *x);
                 }
             }
             *bp = bp.add(NV * 16);
-            *ap = ap.add(1);
+            for p in ap.iter_mut().take(MR.div_ceil(3)) {
+                *p = p.add(1);
+            }
         };
         // The first pf_lines steps also prefetch one line each (a separate loop, so that the
         // common no-prefetch loop carries no extra branch).
