@@ -26,22 +26,26 @@ unsafe fn run(hw: usize, c: usize, input: &[f32], out: &mut [f32]) {
     let inv = _mm256_set1_ps(1.0 / hw as f32);
     let (ip, op) = (input.as_ptr(), out.as_mut_ptr());
     for ch in (0..c).step_by(L * NV) {
+        // Vectors wholly past the last channel are skipped, so no pointer is ever formed
+        // beyond the end of `input` or `out` (found by Miri in the AVX2 build).
+        let live = (c - ch).div_ceil(L).min(NV);
         let mut mask = [_mm256_setzero_si256(); NV];
         for (v, m) in mask.iter_mut().enumerate() {
             let n = (c - ch).saturating_sub(v * L).min(L) as i32;
             *m = _mm256_cmpgt_epi32(_mm256_set1_epi32(n), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
         }
         let mut acc = [_mm256_setzero_ps(); NV];
-        // SAFETY: pixel px, channel ch + v * 8 + lane < c is inside input (hw * c values, checked
+        // SAFETY: only vectors v < live (v * 8 < c - ch) form pointers; pixel px, channel
+        // ch + v * 8 + lane < c is inside input (hw * c values, checked
         // by the caller); the masks limit every access to channels below c; out has c values.
         unsafe {
             for px in 0..hw {
                 let p = ip.add(px * c + ch);
-                for (v, a) in acc.iter_mut().enumerate() {
+                for (v, a) in acc.iter_mut().enumerate().take(live) {
                     *a = _mm256_add_ps(*a, _mm256_maskload_ps(p.add(v * L), mask[v]));
                 }
             }
-            for (v, a) in acc.iter().enumerate() {
+            for (v, a) in acc.iter().enumerate().take(live) {
                 _mm256_maskstore_ps(op.add(ch + v * L), mask[v], _mm256_mul_ps(*a, inv));
             }
         }

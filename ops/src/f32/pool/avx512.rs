@@ -26,21 +26,25 @@ unsafe fn run(hw: usize, c: usize, input: &[f32], out: &mut [f32]) {
     let inv = _mm512_set1_ps(1.0 / hw as f32);
     let (ip, op) = (input.as_ptr(), out.as_mut_ptr());
     for ch in (0..c).step_by(L * NV) {
+        // Vectors wholly past the last channel are skipped, so no pointer is ever formed
+        // beyond the end of `input` or `out` (found by Miri in the AVX2 build).
+        let live = (c - ch).div_ceil(L).min(NV);
         let mut mask = [0u16; NV];
         for (v, m) in mask.iter_mut().enumerate() {
             *m = ((1u32 << (c - ch).saturating_sub(v * L).min(L)) - 1) as u16;
         }
         let mut acc = [_mm512_setzero_ps(); NV];
-        // SAFETY: pixel px, channel ch + v * 16 + lane < c is inside input (hw * c values, checked
+        // SAFETY: only vectors v < live (v * 16 < c - ch) form pointers; pixel px, channel
+        // ch + v * 16 + lane < c is inside input (hw * c values, checked
         // by the caller); the masks limit every access to channels below c; out has c values.
         unsafe {
             for px in 0..hw {
                 let p = ip.add(px * c + ch);
-                for (v, a) in acc.iter_mut().enumerate() {
+                for (v, a) in acc.iter_mut().enumerate().take(live) {
                     *a = _mm512_add_ps(*a, _mm512_maskz_loadu_ps(mask[v], p.add(v * L)));
                 }
             }
-            for (v, a) in acc.iter().enumerate() {
+            for (v, a) in acc.iter().enumerate().take(live) {
                 _mm512_mask_storeu_ps(op.add(ch + v * L), mask[v], _mm512_mul_ps(*a, inv));
             }
         }
