@@ -261,7 +261,18 @@ impl Session {
         };
         let ftz = stairnet_ops::fpenv::DenormalGuard::new();
         match pool {
-            Some(p) => p.install(|| run_all(arena)),
+            Some(p) => p.install(|| {
+                // The other workers spin (taking jobs as they appear) until the run ends, so
+                // each layer's chunks are picked up at once instead of after a wake-up.
+                let done = std::sync::atomic::AtomicBool::new(false);
+                rayon::join(
+                    || {
+                        run_all(arena);
+                        done.store(true, std::sync::atomic::Ordering::Release);
+                    },
+                    || spin_workers(threads.saturating_sub(1), &done),
+                );
+            }),
             None => run_all(arena),
         }
         drop(ftz);
@@ -279,6 +290,28 @@ impl Model {
     /// Channels of the graph output (the class count for classifiers).
     pub fn graph_output_channels(&self) -> usize {
         self.num_classes()
+    }
+}
+
+/// Keeps `k` pool workers busy running whatever jobs appear until `done` is set. Built from
+/// `rayon::join` (stack jobs, no allocation); a spinner that no worker stole runs last on
+/// the caller and returns at once, so this cannot deadlock.
+fn spin_workers(k: usize, done: &std::sync::atomic::AtomicBool) {
+    use std::sync::atomic::Ordering;
+    let spin = || {
+        while !done.load(Ordering::Acquire) {
+            match rayon::yield_now() {
+                Some(rayon::Yield::Executed) => {}
+                _ => std::hint::spin_loop(),
+            }
+        }
+    };
+    match k {
+        0 => {}
+        1 => spin(),
+        _ => {
+            rayon::join(spin, || spin_workers(k - 1, done));
+        }
     }
 }
 
