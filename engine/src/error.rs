@@ -140,7 +140,7 @@ impl fmt::Display for Error {
                 Ok(())
             }
             Error::UnknownArch { name, known } => {
-                write!(f, "unknown architecture `{name}` (known: {})", known.join(", "))
+                write!(f, "unknown architecture {name:?} (known: {})", known.join(", "))
             }
             Error::MissingArch => {
                 write!(f, "no architecture given: pass --arch or store metadata key `arch` in the weights")

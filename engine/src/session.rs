@@ -111,6 +111,8 @@ impl Session {
     pub fn run(&mut self, input: &Tensor) -> Result<Tensor, Error> {
         let (n, _, _) = self.check_input(input.shape(), input.data().len())?;
         let classes = self.model.graph_output_channels();
+        // The input length is checked, so n <= the number of input values: no overflow, no
+        // allocation larger than the input.
         let mut out = vec![0.0f32; n * classes];
         self.run_into(input.shape(), input.data(), &mut out)?;
         Tensor::new(vec![n, classes], out)
@@ -217,6 +219,13 @@ impl Session {
                 expected: expected(),
                 found: shape.to_vec(),
                 reason: format!("rank {} (need 4)", shape.len()),
+            });
+        }
+        if shape[0] == 0 || shape[2] == 0 || shape[3] == 0 {
+            return Err(Error::InputShape {
+                expected: expected(),
+                found: shape.to_vec(),
+                reason: "batch, height and width must be at least 1".into(),
             });
         }
         if shape[1] != c {

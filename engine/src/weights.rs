@@ -80,7 +80,7 @@ impl<'f> WeightReader<'f> {
                 _ => {
                     return Err(Error::InvalidConfig {
                         key: "bn_eps".into(),
-                        reason: format!("`{s}` is not a positive finite number"),
+                        reason: format!("{s:?} is not a positive finite number"),
                     })
                 }
             },

@@ -135,7 +135,7 @@ pub fn build(file: &WeightFile, arch: &str, isa: Isa) -> Result<Model, Error> {
         None => Normalization::IMAGENET,
         Some(s) => Normalization::from_name(s).ok_or_else(|| Error::InvalidConfig {
             key: "preprocess".into(),
-            reason: format!("unknown preprocessing `{s}` (imagenet, keras, zero_one)"),
+            reason: format!("unknown preprocessing {s:?} (imagenet, keras, zero_one)"),
         })?,
     };
     let info = ModelInfo {

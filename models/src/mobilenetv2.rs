@@ -184,7 +184,7 @@ pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa) -> Result<
         None => Normalization::IMAGENET,
         Some(s) => Normalization::from_name(s).ok_or_else(|| Error::InvalidConfig {
             key: "preprocess".into(),
-            reason: format!("unknown preprocessing `{s}` (imagenet, keras, zero_one)"),
+            reason: format!("unknown preprocessing {s:?} (imagenet, keras, zero_one)"),
         })?,
     };
     let info = ModelInfo {

@@ -170,7 +170,7 @@ pub fn build(file: &WeightFile, arch: &str, isa: Isa) -> Result<Model, Error> {
             _ => {
                 return Err(Error::InvalidConfig {
                     key: "ln_eps".into(),
-                    reason: format!("`{s}` is not a positive finite number"),
+                    reason: format!("{s:?} is not a positive finite number"),
                 })
             }
         },
@@ -206,7 +206,7 @@ pub fn build(file: &WeightFile, arch: &str, isa: Isa) -> Result<Model, Error> {
         None => Normalization::ZeroOne,
         Some(s) => Normalization::from_name(s).ok_or_else(|| Error::InvalidConfig {
             key: "preprocess".into(),
-            reason: format!("unknown preprocessing `{s}` (imagenet, keras, zero_one)"),
+            reason: format!("unknown preprocessing {s:?} (imagenet, keras, zero_one)"),
         })?,
     };
     let info = ModelInfo {

@@ -48,7 +48,7 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<DecodedImage, 
     full.max_image_height = Some(limits.max_height);
     full.max_alloc = Some(limits.max_alloc_bytes);
     decoder.set_limits(full).map_err(|e| map_image_error(format, Some((width, height)), limits, e))?;
-    let dynamic = DynamicImage::from_decoder(decoder)
+    let dynamic = decode_contained(format.name(), || DynamicImage::from_decoder(decoder))?
         .map_err(|e| map_image_error(format, Some((width, height)), limits, e))?;
     if dynamic.width() != width || dynamic.height() != height {
         return Err(ImageError::Decode {
@@ -225,4 +225,41 @@ mod tests {
         assert!(matches!(f32_to_u8(&[f32::NEG_INFINITY]), Err(ImageError::NonFiniteInput)));
         assert_eq!(f32_to_u8(&[-1.0, 0.0, 0.5, 1.0, 7.0]).ok(), Some(vec![0, 0, 128, 255, 255]));
     }
+}
+
+thread_local! {
+    /// Set while this thread runs a third-party decoder inside [`decode_contained`].
+    static IN_DECODER: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs a third-party decoder, turning a panic inside it into [`ImageError::Decode`].
+///
+/// zune-jpeg 0.5.15 panics on some malformed JPEGs (an IDCT slice index; upstream
+/// zune-image #362, found by our `image_decode` fuzz target). A panic hook installed once
+/// keeps such contained panics silent (a caller's stderr stays one line per error) and
+/// passes every other panic to the previous hook.
+fn decode_contained<T>(format: &str, f: impl FnOnce() -> T) -> Result<T, ImageError> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !IN_DECODER.with(|d| d.get()) {
+                previous(info);
+            }
+        }));
+    });
+    IN_DECODER.with(|d| d.set(true));
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    IN_DECODER.with(|d| d.set(false));
+    result.map_err(|payload| {
+        let what = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown".to_string());
+        ImageError::Decode {
+            format: format.to_string(),
+            message: format!("the decoder failed internally ({what:?})"),
+        }
+    })
 }
