@@ -8,11 +8,10 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 
 use stairnet::engine::weight_file::WeightFile;
-use stairnet::engine::{Error, SessionOptions, Tensor};
+use stairnet::engine::{SessionOptions, Tensor};
 use stairnet::models::{build, BuildOptions};
 use stairnet_fuzz::{apply_edits, serialize, Edit};
 
@@ -26,24 +25,6 @@ fn one_line(e: &dyn std::fmt::Display) {
     assert!(!msg.is_empty() && !msg.contains('\n'), "{msg:?}");
 }
 
-/// Known defect (reported, `regressions/model_build/`): these errors echo a metadata value
-/// verbatim, so a value holding a newline makes the message multi-line. Counted and printed
-/// once instead of stopping the run; every other error must be one line.
-static KNOWN_MULTILINE: AtomicUsize = AtomicUsize::new(0);
-
-fn one_line_build_error(e: &Error) {
-    let msg = e.to_string();
-    let echoes_metadata = matches!(e, Error::UnknownArch { .. })
-        || matches!(e, Error::InvalidConfig { key, .. } if ["bn_eps", "ln_eps", "preprocess"].contains(&key.as_str()));
-    if msg.contains('\n') && echoes_metadata {
-        if KNOWN_MULTILINE.fetch_add(1, Ordering::Relaxed) == 0 {
-            eprintln!("known defect: metadata value echoed verbatim in a multi-line error: {msg:?}");
-        }
-        return;
-    }
-    one_line(&msg);
-}
-
 fuzz_target!(|data: &[u8]| {
     let edits = Edit::decode(data);
     let (entries, meta, arch) = apply_edits(base(), &edits);
@@ -54,7 +35,7 @@ fuzz_target!(|data: &[u8]| {
     };
     let model = match build(arch, &file, &BuildOptions::default()) {
         Ok(m) => Arc::new(m),
-        Err(e) => return one_line_build_error(&e),
+        Err(e) => return one_line(&e),
     };
     let classes = model.num_classes();
     assert!(classes > 0);
