@@ -157,6 +157,20 @@ fn bench_elementwise(cr: &mut Criterion) {
             bch.iter(|| quantize::quantize_i8_isa(isa, black_box(&fx), qa, &mut out))
         });
     }
+    // The model input: NCHW 3x224x224 f32 into NHWC int8, values on a 1/127.5 grid whose
+    // quotients are often exact half-integers (the tie-breaking case).
+    let img: Vec<f32> = (0..3 * 224 * 224).map(|i| ((i * 7919) % 255) as f32 / 127.5 - 1.0).collect();
+    let qi = QuantParams { scale: 2.0 / 255.0, zero_point: -1 };
+    let mut qimg = vec![0i8; img.len()];
+    for isa in [Isa::Scalar, Isa::detect()] {
+        let id = format!("3x224x224/{}", isa.suffix());
+        g.throughput(Throughput::Elements(img.len() as u64));
+        g.bench_function(BenchmarkId::new("quantize_nchw_to_nhwc_i8", &id), |bch| {
+            bch.iter(|| {
+                quantize::quantize_nchw_to_nhwc_i8_isa(isa, black_box(&img), 3, 224 * 224, qi, &mut qimg)
+            })
+        });
+    }
     let mp = pool::MeanParams::new(qa, qo, 49, Rounding::Double);
     let x = bytes(49 * 1280, 7);
     let mut o = vec![0i8; 1280];

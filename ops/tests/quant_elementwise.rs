@@ -42,6 +42,48 @@ fn isas() -> Vec<Isa> {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
 
+    /// The NCHW -> NHWC input QUANTIZE (f32 reciprocal product with an exact tie test)
+    /// against the f64-division reference: exact and near half-integer quotients (scales
+    /// that are powers of two or 2/255 with inputs on the matching grids, values one ulp
+    /// either side), scales outside the fast path's range, NaN and infinities.
+    #[test]
+    fn quantize_nchw_matches_reference(c in 1usize..6, hw in 1usize..70, seed in any::<u64>()) {
+        let mut rng = Rng::new(seed);
+        let mut q = params(&mut rng);
+        match rng.below(5) {
+            0 => q.scale = 2.0 / 255.0,
+            1 => q.scale = 2f32.powi(rng.below(20) as i32 - 10),
+            2 => q.scale = if rng.below(2) == 0 { 1e-35 } else { 1e35 },
+            _ => {}
+        }
+        let x: Vec<f32> = (0..c * hw)
+            .map(|_| {
+                let v = match rng.below(4) {
+                    0 => rng.below(256) as f32 / 127.5 - 1.0,
+                    1 => (rng.below(600) as f32 - 300.0 + 0.5) * q.scale,
+                    _ => float(&mut rng, q.scale),
+                };
+                match rng.below(4) {
+                    0 => f32::from_bits(v.to_bits().wrapping_add(1)),
+                    1 => f32::from_bits(v.to_bits().wrapping_sub(1)),
+                    _ => v,
+                }
+            })
+            .collect();
+        let mut want = vec![0i8; c * hw];
+        quantize_nchw_to_nhwc_i8_scalar(&x, c, hw, q, &mut want);
+        for ch in 0..c {
+            for p in 0..hw {
+                prop_assert_eq!(want[p * c + ch] as i32, q.quantize(x[ch * hw + p], -128, 127));
+            }
+        }
+        for isa in isas() {
+            let mut got = vec![0i8; c * hw];
+            quantize_nchw_to_nhwc_i8_isa(isa, &x, c, hw, q, &mut got);
+            prop_assert_eq!(&got, &want, "{:?} {:?}", isa, q);
+        }
+    }
+
     #[test]
     fn quantize_paths_match_reference(n in 0usize..100, seed in any::<u64>()) {
         let mut rng = Rng::new(seed);

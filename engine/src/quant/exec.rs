@@ -85,9 +85,13 @@ pub(crate) fn execute(
     } else {
         let a = &mut arena8[..plan.arena_len];
         let iq = q.input;
-        quantize_input(input, plan.input_shape, &mut a[plan.input.clone()], |x, o| {
-            quantize::quantize_i8(x, iq, o)
-        });
+        let s = plan.input_shape;
+        let (img, hw) = (s.image_len(), s.h * s.w);
+        let dst = &mut a[plan.input.clone()];
+        for b in 0..s.n {
+            let (x, o) = (&input[b * img..(b + 1) * img], &mut dst[b * img..(b + 1) * img]);
+            quantize::quantize_nchw_to_nhwc_i8(x, s.c, hw, iq, o);
+        }
         tick(&mut times);
         for step in &plan.steps {
             run_step8(q, &q.nodes[step.node], step, a, pool, threads);

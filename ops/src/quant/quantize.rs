@@ -52,14 +52,7 @@ pub fn quantize_i8_scalar(x: &[f32], q: QuantParams, out: &mut [i8]) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq")]
 unsafe fn quantize_avx512(x: &[f32], q: QuantParams, out: &mut [i8]) {
-    let scale = _mm512_set1_pd(q.scale as f64);
-    // Clamp bounds of the rounded quotient (integers; exact in f64).
-    let lo = _mm512_set1_pd((-128 - q.zero_point as i64) as f64);
-    let hi = _mm512_set1_pd((127 - q.zero_point as i64) as f64);
-    let half = _mm512_set1_pd(0.5);
-    let sign = _mm512_set1_pd(-0.0);
-    let one = _mm512_set1_pd(1.0);
-    let zp = _mm512_set1_epi32(q.zero_point);
+    let k = Quant16::new(q);
     let n = x.len();
     let mut i = 0;
     while i < n {
@@ -67,25 +60,227 @@ unsafe fn quantize_avx512(x: &[f32], q: QuantParams, out: &mut [i8]) {
         // SAFETY: lanes of m are inside x and out.
         unsafe {
             let v = _mm512_maskz_loadu_ps(m, x.as_ptr().add(i));
-            let mut r = [_mm256_setzero_si256(); 2];
-            for (h, r) in r.iter_mut().enumerate() {
-                let f = if h == 0 { _mm512_castps512_ps256(v) } else { _mm512_extractf32x8_ps::<1>(v) };
-                let d = _mm512_div_pd(_mm512_cvtps_pd(f), scale);
-                // round half away: truncate, then step away from zero when |frac| >= 0.5.
-                let t = _mm512_roundscale_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(d);
-                let frac = _mm512_abs_pd(_mm512_sub_pd(d, t));
-                let away = _mm512_cmp_pd_mask::<_CMP_GE_OQ>(frac, half);
-                let step = _mm512_or_pd(_mm512_and_pd(d, sign), one);
-                let t = _mm512_mask_add_pd(t, away, t, step);
-                // NaN -> 0 (then + zp); infinities clamp.
-                let ok = _mm512_cmp_pd_mask::<_CMP_ORD_Q>(d, d);
-                let t = _mm512_maskz_mov_pd(ok, _mm512_min_pd(_mm512_max_pd(t, lo), hi));
-                *r = _mm512_cvtpd_epi32(t);
-            }
-            let y = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(r[0]), r[1]);
-            _mm_mask_storeu_epi8(out.as_mut_ptr().add(i), m, _mm512_cvtepi32_epi8(_mm512_add_epi32(y, zp)));
+            _mm_mask_storeu_epi8(out.as_mut_ptr().add(i), m, k.quantize(v));
         }
         i += 16;
+    }
+}
+
+/// Constants of the AVX-512 QUANTIZE of 16 lanes.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Quant16 {
+    scale: __m512d,
+    lo_d: __m512d,
+    hi_d: __m512d,
+    /// `1 / scale` in f32, or `None` when it is not a normal number (then every vector takes
+    /// the exact f64 path).
+    inv: Option<__m512>,
+    scale_f: __m512,
+    lo: __m512,
+    hi: __m512,
+    zp: __m512i,
+}
+
+/// `|x / scale|` below which the f32 product is checked against a half-integer boundary;
+/// beyond it (and below `−` it) the clamp decides, since `|lo|, |hi| <= 255`.
+#[cfg(target_arch = "x86_64")]
+const FAST_LIMIT: f32 = 300.0;
+/// Distance from a half-integer within which the f32 product `x · (1/scale)` may round
+/// differently from the f64 quotient: its relative error is below 2^-23, so below 300 its
+/// absolute error is below 2^-14.7; 2^-13 leaves a margin.
+#[cfg(target_arch = "x86_64")]
+const FAST_MARGIN: f32 = 1.0 / 8192.0;
+
+#[cfg(target_arch = "x86_64")]
+impl Quant16 {
+    #[target_feature(enable = "avx512f")]
+    fn new(q: QuantParams) -> Quant16 {
+        let inv = 1.0f32 / q.scale;
+        Quant16 {
+            scale: _mm512_set1_pd(q.scale as f64),
+            // Clamp bounds of the rounded quotient (integers; exact in f64 and f32).
+            lo_d: _mm512_set1_pd((-128 - q.zero_point as i64) as f64),
+            hi_d: _mm512_set1_pd((127 - q.zero_point as i64) as f64),
+            // The fast path needs 2^-100 <= scale <= 2^100 (see `quantize`).
+            inv: (inv.is_normal() && (1e-30..=1e30).contains(&q.scale)).then(|| _mm512_set1_ps(inv)),
+            scale_f: _mm512_set1_ps(q.scale),
+            lo: _mm512_set1_ps((-128 - q.zero_point) as f32),
+            hi: _mm512_set1_ps((127 - q.zero_point) as f32),
+            zp: _mm512_set1_epi32(q.zero_point),
+        }
+    }
+
+    /// QUANTIZE of 16 lanes, bit-identical to [`QuantParams::quantize`] with the f64
+    /// division, without dividing: `p = x · (1/scale)` in f32 rounds like the exact quotient
+    /// wherever `p` is at least [`FAST_MARGIN`] from a half-integer `h`; nearer, the sign of
+    /// `x − h · scale` (one FMA, exact in sign) tells on which side of `h` the quotient is.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq")]
+    fn quantize(&self, v: __m512) -> __m128i {
+        let Some(inv) = self.inv else { return self.quantize_exact(v) };
+        let p = _mm512_mul_ps(v, inv);
+        let t = _mm512_roundscale_ps::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(p);
+        // Exact: |t| <= |p| < 2|t| or t = 0. NaN and infinities give NaN (compares false).
+        let frac = _mm512_abs_ps(_mm512_sub_ps(p, t));
+        let near = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(
+            _mm512_abs_ps(_mm512_sub_ps(frac, _mm512_set1_ps(0.5))),
+            _mm512_set1_ps(FAST_MARGIN),
+        ) & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(_mm512_abs_ps(p), _mm512_set1_ps(FAST_LIMIT));
+        let sgn = _mm512_or_ps(_mm512_and_ps(p, _mm512_set1_ps(-0.0)), _mm512_set1_ps(1.0));
+        let mut away = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(frac, _mm512_set1_ps(0.5));
+        if near != 0 {
+            // h = t ± 0.5 (exact); the quotient is at or beyond h (away from zero) exactly
+            // when x − h·scale is zero or has p's sign. scale >= 2^-100 and |h| >= 0.5 keep
+            // every nonzero difference normal, so the FMA cannot round it to zero.
+            let h = _mm512_fmadd_ps(sgn, _mm512_set1_ps(0.5), t);
+            let r = _mm512_fnmadd_ps(h, self.scale_f, v);
+            let beyond = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(_mm512_mul_ps(r, sgn), _mm512_setzero_ps());
+            away = (away & !near) | (beyond & near);
+        }
+        let t = _mm512_mask_add_ps(t, away, t, sgn);
+        // NaN -> 0 (then + zp); infinities clamp.
+        let ok = _mm512_cmp_ps_mask::<_CMP_ORD_Q>(p, p);
+        let t = _mm512_maskz_mov_ps(ok, _mm512_min_ps(_mm512_max_ps(t, self.lo), self.hi));
+        _mm512_cvtepi32_epi8(_mm512_add_epi32(_mm512_cvtps_epi32(t), self.zp))
+    }
+
+    /// QUANTIZE of 16 lanes with the f64 division, as the scalar reference.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq")]
+    fn quantize_exact(&self, v: __m512) -> __m128i {
+        let (half, sign, one) = (_mm512_set1_pd(0.5), _mm512_set1_pd(-0.0), _mm512_set1_pd(1.0));
+        let mut r = [_mm256_setzero_si256(); 2];
+        for (h, r) in r.iter_mut().enumerate() {
+            let f = if h == 0 { _mm512_castps512_ps256(v) } else { _mm512_extractf32x8_ps::<1>(v) };
+            let d = _mm512_div_pd(_mm512_cvtps_pd(f), self.scale);
+            // round half away: truncate, then step away from zero when |frac| >= 0.5.
+            let t = _mm512_roundscale_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(d);
+            let frac = _mm512_abs_pd(_mm512_sub_pd(d, t));
+            let away = _mm512_cmp_pd_mask::<_CMP_GE_OQ>(frac, half);
+            let step = _mm512_or_pd(_mm512_and_pd(d, sign), one);
+            let t = _mm512_mask_add_pd(t, away, t, step);
+            // NaN -> 0 (then + zp); infinities clamp.
+            let ok = _mm512_cmp_pd_mask::<_CMP_ORD_Q>(d, d);
+            let t = _mm512_maskz_mov_pd(ok, _mm512_min_pd(_mm512_max_pd(t, self.lo_d), self.hi_d));
+            *r = _mm512_cvtpd_epi32(t);
+        }
+        let y = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(r[0]), r[1]);
+        _mm512_cvtepi32_epi8(_mm512_add_epi32(y, self.zp))
+    }
+}
+
+/// QUANTIZE of an NCHW image into NHWC: `c` planes of `hw` values in `src`,
+/// `out[p·c + ch] = q.quantize(src[ch·hw + p], −128, 127)` (as [`quantize_i8`]).
+///
+/// # Panics
+/// If `src.len()` or `out.len()` is not `c · hw`.
+pub fn quantize_nchw_to_nhwc_i8(src: &[f32], c: usize, hw: usize, q: QuantParams, out: &mut [i8]) {
+    quantize_nchw_to_nhwc_i8_isa(Isa::detect(), src, c, hw, q, out)
+}
+
+/// [`quantize_nchw_to_nhwc_i8`] with the SIMD level capped at `isa`.
+///
+/// # Panics
+/// If `src.len()` or `out.len()` is not `c · hw`.
+pub fn quantize_nchw_to_nhwc_i8_isa(
+    isa: Isa,
+    src: &[f32],
+    c: usize,
+    hw: usize,
+    q: QuantParams,
+    out: &mut [i8],
+) {
+    assert!(src.len() == c * hw && out.len() == c * hw, "quantize_nchw_to_nhwc_i8: length mismatch");
+    #[cfg(target_arch = "x86_64")]
+    if use_avx512(isa) {
+        // SAFETY: AVX-512 is supported; the lengths agree.
+        unsafe { quantize_nchw_avx512(src, c, hw, q, out) };
+        return;
+    }
+    let _ = isa;
+    quantize_nchw_to_nhwc_i8_scalar(src, c, hw, q, out)
+}
+
+/// Reference of [`quantize_nchw_to_nhwc_i8`].
+///
+/// # Panics
+/// If `src.len()` or `out.len()` is not `c · hw`.
+pub fn quantize_nchw_to_nhwc_i8_scalar(src: &[f32], c: usize, hw: usize, q: QuantParams, out: &mut [i8]) {
+    assert!(src.len() == c * hw && out.len() == c * hw, "quantize_nchw_to_nhwc_i8: length mismatch");
+    for ch in 0..c {
+        for p in 0..hw {
+            out[p * c + ch] = q.quantize(src[ch * hw + p], -128, 127) as i8;
+        }
+    }
+}
+
+/// 16 pixels at a time: each plane's 16 values are quantized into a register, then the
+/// bytes are interleaved (one VBMI byte permute for 3 channels, a small stack copy otherwise).
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW/VL/DQ; `src.len() == out.len() == c · hw`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq")]
+unsafe fn quantize_nchw_avx512(src: &[f32], c: usize, hw: usize, q: QuantParams, out: &mut [i8]) {
+    let k = Quant16::new(q);
+    if c == 1 {
+        // SAFETY: same preconditions.
+        return unsafe { quantize_avx512(src, q, out) };
+    }
+    if c == 3 && std::is_x86_feature_detected!("avx512vbmi") {
+        // SAFETY: VBMI is present; same preconditions.
+        return unsafe { quantize_nchw3_vbmi(src, hw, &k, out) };
+    }
+    let mut buf = [0i8; 16];
+    let mut p = 0;
+    while p < hw {
+        let np = (hw - p).min(16);
+        let m = ((1u32 << np) - 1) as u16;
+        for ch in 0..c {
+            // SAFETY: lanes of m are pixels p..p + np of plane ch, inside src; buf has 16 bytes.
+            unsafe {
+                let v = _mm512_maskz_loadu_ps(m, src.as_ptr().add(ch * hw + p));
+                _mm_storeu_si128(buf.as_mut_ptr().cast(), k.quantize(v));
+            }
+            for (j, &b) in buf[..np].iter().enumerate() {
+                out[(p + j) * c + ch] = b;
+            }
+        }
+        p += np;
+    }
+}
+
+/// The 3-channel case of [`quantize_nchw_avx512`]: 48 interleaved bytes per 16 pixels.
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW/VL/DQ and VBMI; `src.len() == out.len() == 3 · hw`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx512vbmi")]
+unsafe fn quantize_nchw3_vbmi(src: &[f32], hw: usize, k: &Quant16, out: &mut [i8]) {
+    // Output byte j of a block is pixel j / 3 of plane j % 3, which sits at byte
+    // 16·(j % 3) + j / 3 of the register holding the three planes' bytes.
+    let mut idx = [0u8; 64];
+    for (j, v) in idx.iter_mut().enumerate().take(48) {
+        *v = (16 * (j % 3) + j / 3) as u8;
+    }
+    // SAFETY: idx has 64 bytes.
+    let idx = unsafe { _mm512_loadu_si512(idx.as_ptr().cast()) };
+    let mut p = 0;
+    while p < hw {
+        let np = (hw - p).min(16);
+        let m = ((1u32 << np) - 1) as u16;
+        // SAFETY: lanes of m are pixels p..p + np of each plane, inside src; the store mask
+        // covers bytes 3p..3(p + np) of out.
+        unsafe {
+            let a = k.quantize(_mm512_maskz_loadu_ps(m, src.as_ptr().add(p)));
+            let b = k.quantize(_mm512_maskz_loadu_ps(m, src.as_ptr().add(hw + p)));
+            let cc = k.quantize(_mm512_maskz_loadu_ps(m, src.as_ptr().add(2 * hw + p)));
+            let z = _mm512_inserti32x4::<2>(_mm512_inserti32x4::<1>(_mm512_castsi128_si512(a), b), cc);
+            let y = _mm512_permutexvar_epi8(idx, z);
+            let sm: u64 = if np == 16 { (1u64 << 48) - 1 } else { (1u64 << (3 * np)) - 1 };
+            _mm512_mask_storeu_epi8(out.as_mut_ptr().add(3 * p).cast(), sm, y);
+        }
+        p += np;
     }
 }
 
