@@ -200,17 +200,22 @@ unsafe fn body(
                     let pp = patch.as_ptr().add((ox - c0) * k4);
                     let dst = op.add((ri * s.ow + ox) * s.cout);
                     for blk in 0..nblk {
+                        // By reference: a Req512 is 20 vectors, too big to copy per block.
+                        let uncached;
                         let (mask, bv, req) = match cache.get(blk) {
-                            Some(&(m, b, Some(r))) => (m, b, r),
-                            _ => prep(s, w, bias, rq, corr, blk),
+                            Some((m, b, Some(r))) => (*m, *b, r),
+                            _ => {
+                                uncached = prep(s, w, bias, rq, corr, blk);
+                                (uncached.0, uncached.1, &uncached.2)
+                            }
                         };
                         let wb = w.data.as_ptr().add(blk * nk * 64);
                         let d = dst.add(blk * L);
                         match np {
-                            4 => finish(&dot::<4>(pp, k4, nk, wb, bv), d, s.cout, mask, &req),
-                            3 => finish(&dot::<3>(pp, k4, nk, wb, bv), d, s.cout, mask, &req),
-                            2 => finish(&dot::<2>(pp, k4, nk, wb, bv), d, s.cout, mask, &req),
-                            _ => finish(&dot::<1>(pp, k4, nk, wb, bv), d, s.cout, mask, &req),
+                            4 => finish(&dot::<4>(pp, k4, nk, wb, bv), d, s.cout, mask, req),
+                            3 => finish(&dot::<3>(pp, k4, nk, wb, bv), d, s.cout, mask, req),
+                            2 => finish(&dot::<2>(pp, k4, nk, wb, bv), d, s.cout, mask, req),
+                            _ => finish(&dot::<1>(pp, k4, nk, wb, bv), d, s.cout, mask, req),
                         }
                     }
                     ox += np;
