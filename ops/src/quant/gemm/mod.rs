@@ -425,8 +425,15 @@ struct Simd {
 
 /// Largest accumulator tile (rows x columns) of any variant (AMX: 16 x 64).
 const MAX_ACC: usize = 1024;
-/// Rows per block of the driver (row sums are computed per block).
-const ROW_BLOCK: usize = 192;
+/// Most rows per block of the driver (row sums are computed per block).
+const ROW_BLOCK: usize = 1536;
+
+/// Rows per block for depth `k`: about 16 KiB of `A` (L1-resident while its panels run),
+/// 192 to [`ROW_BLOCK`] rows, a multiple of 48 (every tile height divides it). Short-K
+/// layers get long blocks, so each panel's epilogue constants are built less often.
+fn row_block(k: usize) -> usize {
+    (16384 / k.max(1)).clamp(192, ROW_BLOCK) / 48 * 48
+}
 
 /// One row block over one panel.
 struct PanelArgs {
@@ -557,7 +564,7 @@ unsafe fn drive(s: &Simd, m: usize, a: *const i8, lda: usize, b: &PackedQB, out:
     let flip = s.layout == Layout::Vnni;
     let mut r0 = 0;
     while r0 < m {
-        let rows = ROW_BLOCK.min(m - r0);
+        let rows = row_block(k).min(m - r0);
         // SAFETY: rows r0..r0 + rows are inside A (caller).
         let ab = unsafe { a.add(r0 * lda) };
         if flip {
