@@ -353,7 +353,7 @@ proptest! {
     }
 }
 
-/// Fixed cases at the edges: m = 1, k = 0..=5, odd n, the full row block and large K.
+/// Fixed cases at the edges: m = 1, k = 0..=5, odd n, several row blocks and large K.
 #[test]
 fn qgemm_edge_shapes() {
     let mut seed = 1;
@@ -377,6 +377,11 @@ fn qgemm_edge_shapes() {
         (64, 63, 130),
         (200, 577, 100),
         (193, 1280, 40),
+        // Short K: row blocks of 1536 (k <= 10), 1008 (k = 16) and 672 (k = 24) rows, the
+        // last one partial.
+        (3100, 4, 20),
+        (2100, 16, 17),
+        (1400, 24, 33),
     ] {
         for rounding in [Rounding::Double, Rounding::Single] {
             for add in [false, true] {
