@@ -158,7 +158,7 @@ impl Session {
     pub fn run_into(&mut self, shape: &[usize], input: &[f32], out: &mut [f32]) -> Result<(), Error> {
         let (n, h, w) = self.check_input(shape, input.len())?;
         if self.opts.non_finite == NonFinitePolicy::Error {
-            if let Some(index) = input.iter().position(|v| !v.is_finite()) {
+            if let Some(index) = first_non_finite(input) {
                 return Err(Error::NonFiniteInput { index, value: input[index] });
             }
         }
@@ -389,6 +389,19 @@ impl Model {
     pub fn graph_output_channels(&self) -> usize {
         self.num_classes()
     }
+}
+
+/// Index of the first NaN or infinity in `x`. Blocks of 64 are tested branch-free (the
+/// compiler vectorises the OR of exponent tests); only a block that has one is searched.
+fn first_non_finite(x: &[f32]) -> Option<usize> {
+    const EXP: u32 = 0x7f80_0000;
+    for (b, c) in x.chunks(64).enumerate() {
+        let bad = c.iter().fold(0u32, |a, v| a | u32::from(v.to_bits() & EXP == EXP));
+        if bad != 0 {
+            return c.iter().position(|v| !v.is_finite()).map(|i| b * 64 + i);
+        }
+    }
+    None
 }
 
 /// Keeps `k` pool workers busy running whatever jobs appear until `done` is set. Built from
@@ -795,5 +808,25 @@ pub(crate) fn for_images(rows: Range<usize>, oh: usize, mut f: impl FnMut(usize,
         let end = ((img + 1) * oh).min(rows.end);
         f(img, (r - img * oh)..(end - img * oh), r - rows.start);
         r = end;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::first_non_finite;
+
+    #[test]
+    fn first_non_finite_finds_the_first_bad_value() {
+        let mut x = vec![1.5f32; 300];
+        assert_eq!(first_non_finite(&x), None);
+        assert_eq!(first_non_finite(&[]), None);
+        x[0] = f32::MAX;
+        x[1] = -f32::MAX;
+        x[2] = f32::MIN_POSITIVE / 4.0;
+        assert_eq!(first_non_finite(&x), None);
+        for (i, bad) in [(299, f32::NAN), (200, f32::NEG_INFINITY), (64, f32::INFINITY), (63, -f32::NAN)] {
+            x[i] = bad;
+            assert_eq!(first_non_finite(&x), Some(i));
+        }
     }
 }
