@@ -565,9 +565,9 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
                     bias: Some(&c.bias),
                     residual: res.map(|r| (&r[rows.start * nn..rows.end * nn], nn)),
                     act: c.act,
+                    silu: c.silu,
                 };
                 gemm::gemm(rows.len(), &x[rows.start * k..rows.end * k], k, b, o, nn, &epi);
-                post(c, o);
             });
         }
         (Op::Conv(c), StepGeom::Depthwise(s)) => {
@@ -577,9 +577,8 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
                 for_images(rows, s.oh, |img, r, off| {
                     let input = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
                     let o = &mut o[off * row_len..(off + r.len()) * row_len];
-                    dwconv::dwconv(&s, input, wt, &c.bias, c.act, o, r);
+                    dwconv::dwconv_silu(&s, input, wt, &c.bias, c.act, c.silu, o, r);
                 });
-                post(c, o);
             });
         }
         (Op::Conv(c), StepGeom::Conv(s)) => {
@@ -605,7 +604,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
             }
         }
         (Op::Dense(d), StepGeom::Gemm { m }) => {
-            let epi = gemm::Epilogue { bias: Some(&d.bias), residual: None, act: d.act };
+            let epi = gemm::Epilogue { bias: Some(&d.bias), residual: None, act: d.act, silu: false };
             gemm::gemm(m, &x[..m * d.k], d.k, &d.weights, &mut out[..m * os.c], os.c, &epi);
         }
         (Op::LayerNorm(l), StepGeom::Rows { rows }) => {
@@ -741,17 +740,22 @@ fn run_fused(
                     let dst = &mut ebuf[(first_new - a) * s.w * e..(b - a) * s.w * e];
                     match (&ex.weights, f.expand_conv) {
                         (ConvWeights::Pointwise(b1), None) => {
-                            let epi = gemm::Epilogue { bias: Some(&ex.bias), residual: None, act: ex.act };
+                            let epi = gemm::Epilogue {
+                                bias: Some(&ex.bias),
+                                residual: None,
+                                act: ex.act,
+                                silu: ex.silu,
+                            };
                             let src = &x_img[first_new * s.w * cin..b * s.w * cin];
                             gemm::gemm((b - first_new) * s.w, src, cin, b1, dst, e, &epi);
                         }
                         (ConvWeights::General(wc), Some(cs)) => {
                             conv::conv2d(&cs, x_img, wc, &ex.bias, ex.act, dst, first_new..b);
+                            if ex.silu {
+                                silu::silu_inplace_isa(model.isa, dst);
+                            }
                         }
                         _ => return,
-                    }
-                    if ex.silu {
-                        silu::silu_inplace_isa(model.isa, dst);
                     }
                 }
                 (ha, hb) = (a, b);
@@ -765,14 +769,13 @@ fn run_fused(
                     ..s
                 };
                 let d = &mut dbuf[..band_rows * s.ow * e];
-                dwconv::dwconv(&bs, &ebuf[..(b - a) * s.w * e], w2, &dw.bias, dw.act, d, 0..band_rows);
-                if dw.silu {
-                    silu::silu_inplace_isa(model.isa, d);
-                }
+                let src = &ebuf[..(b - a) * s.w * e];
+                dwconv::dwconv_silu(&bs, src, w2, &dw.bias, dw.act, dw.silu, d, 0..band_rows);
                 let epi = gemm::Epilogue {
                     bias: Some(&pr.bias),
                     residual: res_img.map(|rr| (&rr[oy0 * row_len..oy1 * row_len], cout)),
                     act: pr.act,
+                    silu: pr.silu,
                 };
                 let o = &mut out_rows(o, off, r.start, oy0, oy1, row_len)[..];
                 gemm::gemm(band_rows * s.ow, d, e, b3, o, cout, &epi);

@@ -5,7 +5,8 @@ mod common;
 
 use common::{assert_detection_matches_cpu, assert_ran_all_supported, close, tolerance, Rng};
 use proptest::prelude::*;
-use stairnet_ops::f32::dwconv::{dwconv, scalar, DwShape, PackedDw, VARIANTS};
+use stairnet_ops::f32::dwconv::{dwconv_silu, scalar, DwShape, PackedDw, VARIANTS};
+use stairnet_ops::f32::silu::silu_inplace_isa;
 use stairnet_ops::pad::conv_out_len;
 use stairnet_ops::{Activation, Isa, Pad4};
 
@@ -15,6 +16,8 @@ struct Case {
     /// Requested output rows (`start..end` within `0..oh`).
     rows: (usize, usize),
     act: Activation,
+    /// SiLU after the activation.
+    silu: bool,
     seed: u64,
 }
 
@@ -28,13 +31,13 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
     let len = rows.len() * s.ow * s.c;
     let reference = PackedDw::pack(Isa::Scalar, s.c, s.kh, s.kw, &wt);
     let mut want = vec![f32::NAN; len];
-    scalar::dwconv(s, &input, &reference, &bias, c.act, &mut want, rows.clone());
+    scalar::dwconv_silu(s, &input, &reference, &bias, c.act, c.silu, &mut want, rows.clone());
     let mut ran = Vec::new();
     for v in VARIANTS {
         let Some(pw) = PackedDw::pack_variant(v, s.c, s.kh, s.kw, &wt) else { continue };
         ran.push(v.name);
         let mut got = vec![f32::NAN; len + 7];
-        dwconv(s, &input, &pw, &bias, c.act, &mut got, rows.clone());
+        dwconv_silu(s, &input, &pw, &bias, c.act, c.silu, &mut got, rows.clone());
         if got[len..].iter().any(|x| !x.is_nan()) {
             return Err(format!("{}: wrote past the requested rows in {c:?}", v.name));
         }
@@ -56,7 +59,13 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                         }
                     }
                     let i = (ri * s.ow + ox) * s.c + ch;
-                    let tol = tolerance(terms, abs);
+                    // SiLU's slope is within [-0.1, 1.1], and each level's SiLU is within 3 ulp
+                    // of the reference (see `stairnet_ops::f32::silu`).
+                    let tol = if c.silu {
+                        1.1 * tolerance(terms, abs) + 4.0 * f32::EPSILON as f64 * want[i].abs() as f64 + 1e-35
+                    } else {
+                        tolerance(terms, abs)
+                    };
                     if !close(got[i], want[i], tol) {
                         return Err(format!(
                             "{}: (oy {oy}, ox {ox}, ch {ch}) got {} want {} tol {tol} in {c:?}",
@@ -72,11 +81,20 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
         while r0 < rows.end {
             let r1 = r0 + 1 + rng.below(rows.end - r0);
             let at = (r0 - rows.start) * s.ow * s.c;
-            dwconv(s, &input, &pw, &bias, c.act, &mut chunked[at..], r0..r1);
+            dwconv_silu(s, &input, &pw, &bias, c.act, c.silu, &mut chunked[at..], r0..r1);
             r0 = r1;
         }
         if got[..len].iter().zip(&chunked).any(|(x, y)| x.to_bits() != y.to_bits()) {
             return Err(format!("{}: row chunking changed the result of {c:?}", v.name));
+        }
+        // The fused SiLU gives the bits of a separate SiLU pass at the variant's level.
+        if c.silu {
+            let mut plain = vec![f32::NAN; len];
+            dwconv_silu(s, &input, &pw, &bias, c.act, false, &mut plain, rows.clone());
+            silu_inplace_isa(v.isa, &mut plain);
+            if got[..len].iter().zip(&plain).any(|(x, y)| x.to_bits() != y.to_bits()) {
+                return Err(format!("{}: fused SiLU differs from the SiLU pass in {c:?}", v.name));
+            }
         }
     }
     Ok(ran)
@@ -134,9 +152,15 @@ fn case() -> impl Strategy<Value = Case> {
         )
         .prop_flat_map(|s| {
             let oh = s.oh;
-            (Just(s), (0..oh).prop_flat_map(move |r0| (Just(r0), r0 + 1..=oh)), act(), any::<u64>())
+            (
+                Just(s),
+                (0..oh).prop_flat_map(move |r0| (Just(r0), r0 + 1..=oh)),
+                act(),
+                any::<bool>(),
+                any::<u64>(),
+            )
         })
-        .prop_map(|(s, rows, act, seed)| Case { s, rows, act, seed })
+        .prop_map(|(s, rows, act, silu, seed)| Case { s, rows, act, silu, seed })
 }
 
 fn act() -> impl Strategy<Value = Activation> {
@@ -163,8 +187,15 @@ fn shape(h: usize, w: usize, c: usize, k: usize, stride: usize, pad: Pad4) -> Dw
 #[test]
 fn dwconv_all_supported_variants_exercised() {
     assert_detection_matches_cpu();
-    let c = Case { s: shape(9, 7, 17, 3, 2, Pad4::same(1)), rows: (1, 5), act: Activation::Relu6, seed: 5 };
+    let c = Case {
+        s: shape(9, 7, 17, 3, 2, Pad4::same(1)),
+        rows: (1, 5),
+        act: Activation::Relu6,
+        silu: false,
+        seed: 5,
+    };
     let ran = check(&c).unwrap();
+    check(&Case { act: Activation::None, silu: true, ..c.clone() }).unwrap();
     eprintln!("dwconv variants exercised on this host ({:?}): {ran:?}", Isa::detect());
     let all: Vec<_> = VARIANTS.iter().map(|v| (v.name, v.isa)).collect();
     assert_ran_all_supported(&ran, &all);
@@ -181,9 +212,13 @@ fn dwconv_mobilenet_like_shapes() {
         (1, 960, 3, 1, Pad4::same(1)),
         (15, 40, 5, 2, Pad4::same(2)),
         (15, 40, 5, 1, Pad4 { top: 1, bottom: 3, left: 2, right: 0 }),
+        // MobileViT-XS bands: 64 and 192 channels, stride 1 and 2.
+        (14, 64, 3, 1, Pad4 { top: 0, bottom: 0, left: 1, right: 1 }),
+        (17, 192, 3, 2, Pad4::same(1)),
     ] {
         let s = shape(h, h, c, k, stride, pad);
-        let c = Case { s, rows: (s.oh / 3, s.oh), act: Activation::Relu6, seed: h as u64 };
+        let c = Case { s, rows: (s.oh / 3, s.oh), act: Activation::Relu6, silu: false, seed: h as u64 };
         check(&c).unwrap();
+        check(&Case { act: Activation::None, silu: true, ..c }).unwrap();
     }
 }

@@ -5,6 +5,7 @@ mod common;
 use common::{assert_detection_matches_cpu, assert_ran_all_supported, close, tolerance, Rng};
 use proptest::prelude::*;
 use stairnet_ops::f32::gemm::{gemm, scalar, Epilogue, PackedB, VARIANTS};
+use stairnet_ops::f32::silu::silu_inplace_isa;
 use stairnet_ops::{Activation, Isa};
 
 /// One drawn problem.
@@ -19,6 +20,8 @@ struct Case {
     bias: bool,
     residual: bool,
     act: Activation,
+    /// SiLU after the activation.
+    silu: bool,
     seed: u64,
 }
 
@@ -50,6 +53,7 @@ fn epi<'a>(c: &Case, d: &'a Data) -> Epilogue<'a> {
         bias: c.bias.then_some(&d.bias[..]),
         residual: c.residual.then_some((&d.res[..], d.ldc)),
         act: c.act,
+        silu: c.silu,
     }
 }
 
@@ -85,12 +89,15 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                     s += d.res[i * d.ldc + j].abs() as f64;
                 }
                 let w = want[i * d.ldc + j];
-                if !close(g, w, tolerance(c.k, s)) {
-                    return Err(format!(
-                        "{}: ({i}, {j}) got {g} want {w} tol {} in {c:?}",
-                        v.name,
-                        tolerance(c.k, s)
-                    ));
+                // SiLU's slope is within [-0.1, 1.1], and each level's SiLU is within 3 ulp of
+                // the reference (see `stairnet_ops::f32::silu`).
+                let tol = if c.silu {
+                    1.1 * tolerance(c.k, s) + 4.0 * f32::EPSILON as f64 * w.abs() as f64 + 1e-35
+                } else {
+                    tolerance(c.k, s)
+                };
+                if !close(g, w, tol) {
+                    return Err(format!("{}: ({i}, {j}) got {g} want {w} tol {tol} in {c:?}", v.name));
                 }
             }
         }
@@ -104,12 +111,24 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                 bias: e.bias,
                 residual: e.residual.map(|(r, ld)| (&r[i0 * ld..], ld)),
                 act: e.act,
+                silu: e.silu,
             };
             gemm(rows, &d.a[i0 * d.lda..], d.lda, &pb, &mut chunked[i0 * d.ldc..], d.ldc, &e2);
             i0 += rows;
         }
         if got.iter().zip(&chunked).any(|(x, y)| x.to_bits() != y.to_bits()) {
             return Err(format!("{}: row chunking changed the result of {c:?}", v.name));
+        }
+        // The fused SiLU gives the bits of a separate SiLU pass at the variant's level.
+        if c.silu {
+            let mut plain = vec![f32::NAN; c.m * d.ldc];
+            gemm(c.m, &d.a, d.lda, &pb, &mut plain, d.ldc, &Epilogue { silu: false, ..e });
+            for row in plain.chunks_mut(d.ldc) {
+                silu_inplace_isa(v.isa, &mut row[..c.n]);
+            }
+            if got.iter().zip(&plain).any(|(x, y)| x.to_bits() != y.to_bits()) {
+                return Err(format!("{}: fused SiLU differs from the SiLU pass in {c:?}", v.name));
+            }
         }
     }
     Ok(ran)
@@ -163,10 +182,11 @@ fn case() -> impl Strategy<Value = Case> {
         any::<bool>(),
         any::<bool>(),
         act(),
+        any::<bool>(),
         any::<u64>(),
     )
         .prop_filter("keep one case under ~4M MACs", |t| t.0 * t.1 * t.2 <= 4_000_000)
-        .prop_map(|(m, k, n, pad_a, pad_c, bias, residual, act, seed)| Case {
+        .prop_map(|(m, k, n, pad_a, pad_c, bias, residual, act, silu, seed)| Case {
             m,
             k,
             n,
@@ -175,6 +195,7 @@ fn case() -> impl Strategy<Value = Case> {
             bias,
             residual,
             act,
+            silu,
             seed,
         })
 }
@@ -206,6 +227,7 @@ fn gemm_all_supported_variants_exercised() {
         bias: true,
         residual: true,
         act: Activation::Relu6,
+        silu: false,
         seed: 7,
     };
     let ran = check(&c).unwrap();
@@ -225,6 +247,7 @@ fn gemm_k_zero_writes_bias_and_residual() {
             bias: true,
             residual: true,
             act: Activation::None,
+            silu: false,
             seed: 3,
         };
         check(&c).unwrap();
@@ -255,9 +278,12 @@ fn gemm_mobilenet_shapes() {
             bias: true,
             residual: n == 24,
             act: Activation::Relu6,
+            silu: false,
             seed: 11,
         };
         check(&c).unwrap();
+        // MobileViT's SiLU layers (no clamp).
+        check(&Case { act: Activation::None, silu: true, ..c }).unwrap();
     }
 }
 
@@ -274,7 +300,7 @@ fn gemm_nan_and_inf_propagate() {
         for act in [Activation::None, Activation::Relu, Activation::Relu6] {
             let pb = PackedB::pack_variant(v, k, n, &b).unwrap();
             let mut c = vec![0.0; 2 * n];
-            gemm(2, &a, k, &pb, &mut c, n, &Epilogue { bias: None, residual: None, act });
+            gemm(2, &a, k, &pb, &mut c, n, &Epilogue { bias: None, residual: None, act, silu: false });
             assert!(c[..n].iter().all(|x| x.is_nan()), "{} {act:?}", v.name);
             let want = if act == Activation::Relu6 { 6.0 } else { f32::INFINITY };
             assert!(c[n..].iter().all(|&x| x == want), "{} {act:?}", v.name);

@@ -146,7 +146,7 @@ unsafe fn run(
         return;
     }
     let band = (BAND_VALUES / (s.ow * k).max(1)).clamp(1, rows.len());
-    let epi = Epilogue { bias: Some(&bias[..s.cout]), residual: None, act };
+    let epi = Epilogue { bias: Some(&bias[..s.cout]), residual: None, act, silu: false };
     let out_row = s.ow * s.cout;
     with_scratch(band * s.ow * k, |buf| {
         let mut oy0 = rows.start;

@@ -25,12 +25,14 @@ pub(super) const VARIANT: DwVariant = DwVariant { name: "f32_dwconv_c8_avx2", is
 
 /// # Safety
 /// See [`super::DwFn`]; the CPU supports AVX2 and FMA.
+#[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn run(
     s: &DwShape,
     input: &[f32],
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
+    silu: bool,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -38,11 +40,11 @@ unsafe fn run(
     // (0 means "read it from the shape at run time").
     unsafe {
         match (s.kh, s.kw, s.sw) {
-            (3, 3, 1) => body::<3, 3, 1>(s, input, w, bias, act, out, rows),
-            (3, 3, 2) => body::<3, 3, 2>(s, input, w, bias, act, out, rows),
-            (5, 5, 1) => body::<5, 5, 1>(s, input, w, bias, act, out, rows),
-            (5, 5, 2) => body::<5, 5, 2>(s, input, w, bias, act, out, rows),
-            _ => body::<0, 0, 0>(s, input, w, bias, act, out, rows),
+            (3, 3, 1) => body::<3, 3, 1>(s, input, w, bias, act, silu, out, rows),
+            (3, 3, 2) => body::<3, 3, 2>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 1) => body::<5, 5, 1>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 2) => body::<5, 5, 2>(s, input, w, bias, act, silu, out, rows),
+            _ => body::<0, 0, 0>(s, input, w, bias, act, silu, out, rows),
         }
     }
 }
@@ -78,6 +80,26 @@ unsafe fn finish(p: *mut f32, mask: __m256i, acc: __m256, bias: __m256, lo: __m2
     unsafe { _mm256_maskstore_ps(p, mask, y) }
 }
 
+/// SiLU in place on `n` pixels `stride` values apart from `p` (lanes of `mask`), just stored and
+/// still in L1. Kept out of line: inlined, its constants crowd the registers of the pixel
+/// blocks (the GEMM tile spilled its accumulators that way).
+///
+/// # Safety
+/// The `n` pixels are valid for reading and writing the lanes set in `mask`; the CPU supports
+/// AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline(never)]
+unsafe fn silu_pixels(p: *mut f32, stride: usize, n: usize, mask: __m256i) {
+    for j in 0..n {
+        // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
+        unsafe {
+            let q = p.add(j * stride);
+            _mm256_maskstore_ps(q, mask, crate::f32::silu::silu256(_mm256_maskload_ps(q, mask)));
+        }
+    }
+}
+
 /// The kernel body, monomorphised for `KH x KW` taps at horizontal stride `SW`
 /// (`0` = generic: taken from `s`, weights read from memory per tap).
 ///
@@ -89,12 +111,14 @@ unsafe fn finish(p: *mut f32, mask: __m256i, acc: __m256, bias: __m256, lo: __m2
 /// See [`super::DwFn`]; the CPU supports AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     s: &DwShape,
     input: &[f32],
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
+    silu: bool,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -152,6 +176,9 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                         for (j, a) in acc.iter().enumerate() {
                             finish(op.add((ri * s.ow + ox + j) * c + ch), mask, *a, bv, lo, hi);
                         }
+                        if silu {
+                            silu_pixels(op.add((ri * s.ow + ox) * c + ch), c, PX, mask);
+                        }
                         ox += PX;
                         continue;
                     }
@@ -169,7 +196,11 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                             acc = _mm256_fmadd_ps(x, wt, acc);
                         }
                     }
-                    finish(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi);
+                    let dst = op.add((ri * s.ow + ox) * c + ch);
+                    finish(dst, mask, acc, bv, lo, hi);
+                    if silu {
+                        silu_pixels(dst, c, 1, mask);
+                    }
                     ox += 1;
                 }
             }
@@ -178,12 +209,14 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
 }
 
 #[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     _: &DwShape,
     _: &[f32],
     _: &PackedDw,
     _: &[f32],
     _: Activation,
+    _: bool,
     _: &mut [f32],
     _: Range<usize>,
 ) {

@@ -33,12 +33,14 @@ pub(super) const VARIANT: DwVariant =
 
 /// # Safety
 /// See [`super::DwFn`]; the CPU supports AVX-512F.
+#[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn run(
     s: &DwShape,
     input: &[f32],
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
+    silu: bool,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -46,11 +48,11 @@ unsafe fn run(
     // (0 means "read it from the shape at run time").
     unsafe {
         match (s.kh, s.kw, s.sw) {
-            (3, 3, 1) => body::<3, 3, 1>(s, input, w, bias, act, out, rows),
-            (3, 3, 2) => body::<3, 3, 2>(s, input, w, bias, act, out, rows),
-            (5, 5, 1) => body::<5, 5, 1>(s, input, w, bias, act, out, rows),
-            (5, 5, 2) => body::<5, 5, 2>(s, input, w, bias, act, out, rows),
-            _ => body::<0, 0, 0>(s, input, w, bias, act, out, rows),
+            (3, 3, 1) => body::<3, 3, 1>(s, input, w, bias, act, silu, out, rows),
+            (3, 3, 2) => body::<3, 3, 2>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 1) => body::<5, 5, 1>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 2) => body::<5, 5, 2>(s, input, w, bias, act, silu, out, rows),
+            _ => body::<0, 0, 0>(s, input, w, bias, act, silu, out, rows),
         }
     }
 }
@@ -86,6 +88,26 @@ unsafe fn finish(p: *mut f32, mask: u16, acc: __m512, bias: __m512, lo: __m512, 
     unsafe { _mm512_mask_storeu_ps(p, mask, y) }
 }
 
+/// SiLU in place on `n` pixels `stride` values apart from `p` (lanes of `mask`), just stored and
+/// still in L1. Kept out of line: inlined, its constants crowd the registers of the pixel
+/// blocks (the GEMM tile spilled its accumulators that way).
+///
+/// # Safety
+/// The `n` pixels are valid for reading and writing the lanes set in `mask`; the CPU supports
+/// AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline(never)]
+unsafe fn silu_pixels(p: *mut f32, stride: usize, n: usize, mask: u16) {
+    for j in 0..n {
+        // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
+        unsafe {
+            let q = p.add(j * stride);
+            _mm512_mask_storeu_ps(q, mask, crate::f32::silu::silu512(_mm512_maskz_loadu_ps(mask, q)));
+        }
+    }
+}
+
 /// The kernel body, monomorphised for `KH x KW` taps at horizontal stride `SW`
 /// (`0` = generic: taken from `s`, weights read from memory per tap).
 ///
@@ -97,12 +119,14 @@ unsafe fn finish(p: *mut f32, mask: u16, acc: __m512, bias: __m512, lo: __m512, 
 /// See [`super::DwFn`]; the CPU supports AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     s: &DwShape,
     input: &[f32],
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
+    silu: bool,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -141,7 +165,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                         let rp = ip.add(ix0 as usize * c + ch);
                         let dst = op.add((ri * s.ow + ox) * c + ch);
                         let rs = s.w * c;
-                        let blk = BlockArgs { rp, iy0, ky0, ky1, rs, c, dst, mask, bv, lo, hi };
+                        let blk = BlockArgs { rp, iy0, ky0, ky1, rs, c, dst, mask, bv, lo, hi, silu };
                         // Eight pixels (eight FMA chains) hide the FMA latency on 3x3 stride 1;
                         // wider taps or strides fall back to PX (register and column budget).
                         if KH == 3 && KW == 3 && SW == 1 && ox + 2 * PX <= ox_hi {
@@ -186,7 +210,11 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                             acc = _mm512_fmadd_ps(x, wt, acc);
                         }
                     }
-                    finish(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi);
+                    let dst = op.add((ri * s.ow + ox) * c + ch);
+                    finish(dst, mask, acc, bv, lo, hi);
+                    if silu {
+                        silu_pixels(dst, c, 1, mask);
+                    }
                     ox += 1;
                 }
             }
@@ -196,7 +224,8 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
 
 /// What [`block`] needs: the input pixel at `(0, ix0)` of the block's first column (`rp`, rows
 /// `rs` apart, the image row of kernel row `ky` is `iy0 + ky`), the valid kernel rows
-/// `ky0..ky1`, the pixel stride `c`, the output pixel `dst`, the lane mask and epilogue values.
+/// `ky0..ky1`, the pixel stride `c`, the output pixel `dst`, the lane mask and epilogue values
+/// (bias, clamp bounds, SiLU).
 #[cfg(target_arch = "x86_64")]
 struct BlockArgs {
     rp: *const f32,
@@ -210,6 +239,7 @@ struct BlockArgs {
     bv: __m512,
     lo: __m512,
     hi: __m512,
+    silu: bool,
 }
 
 /// `P` interior output pixels of one channel group (all taps inside the row): `P` independent
@@ -247,16 +277,21 @@ unsafe fn block<const KH: usize, const KW: usize, const SW: usize, const P: usiz
         for (j, a) in acc.iter().enumerate() {
             finish(b.dst.add(j * b.c), b.mask, *a, b.bv, b.lo, b.hi);
         }
+        if b.silu {
+            silu_pixels(b.dst, b.c, P, b.mask);
+        }
     }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     _: &DwShape,
     _: &[f32],
     _: &PackedDw,
     _: &[f32],
     _: Activation,
+    _: bool,
     _: &mut [f32],
     _: Range<usize>,
 ) {

@@ -9,9 +9,9 @@
 //! stride 1 and 2, and a generic path for any other `kh x kw` and stride.
 //!
 //! # Determinism
-//! Every output element is `act((sum over in-bounds taps in (ky, kx) order) + bias)`, with the
-//! same operations whether the pixel is on the border or inside, so any split of the output
-//! rows gives bit-identical results.
+//! Every output element is `act((sum over in-bounds taps in (ky, kx) order) + bias)` (then SiLU
+//! with [`dwconv_silu`]), with the same operations whether the pixel is on the border or inside,
+//! so any split of the output rows gives bit-identical results.
 
 use crate::{Activation, Isa, Pad4};
 use std::ops::Range;
@@ -38,7 +38,7 @@ pub struct DwVariant {
 /// # Safety
 /// The caller guarantees what [`dwconv`] checks (shape, slice lengths, weights packed by this
 /// variant with `w.c`, `w.kh`, `w.kw` matching the shape) and that the CPU supports the ISA.
-type DwFn = unsafe fn(&DwShape, &[f32], &PackedDw, &[f32], Activation, &mut [f32], Range<usize>);
+type DwFn = unsafe fn(&DwShape, &[f32], &PackedDw, &[f32], Activation, bool, &mut [f32], Range<usize>);
 
 impl DwVariant {
     /// True when this CPU can run the variant.
@@ -169,6 +169,26 @@ pub fn dwconv(
     out: &mut [f32],
     rows: Range<usize>,
 ) {
+    dwconv_silu(s, input, w, bias, act, false, out, rows)
+}
+
+/// [`dwconv`], then SiLU on every output when `silu` (in registers, before the store):
+/// [`crate::f32::silu::silu`] in the reference, the SiLU of the variant's ISA level in the others
+/// (the same bits as [`crate::f32::silu::silu_inplace_isa`] at that level after [`dwconv`]).
+///
+/// # Panics
+/// On inconsistent lengths (planner bugs).
+#[allow(clippy::too_many_arguments)] // dwconv's arguments plus the SiLU flag
+pub fn dwconv_silu(
+    s: &DwShape,
+    input: &[f32],
+    w: &PackedDw,
+    bias: &[f32],
+    act: Activation,
+    silu: bool,
+    out: &mut [f32],
+    rows: Range<usize>,
+) {
     assert!(input.len() >= s.h * s.w * s.c, "dwconv: input too short");
     assert!(w.c == s.c && w.kh == s.kh && w.kw == s.kw, "dwconv: weights do not match shape");
     assert!(bias.len() >= s.c, "dwconv: bias too short");
@@ -188,7 +208,7 @@ pub fn dwconv(
     assert!(w.data.len() >= v.packed_len(w.c, w.kh * w.kw), "dwconv: packed data too short");
     // SAFETY: the asserts above establish every precondition of DwFn: shape and slices agree,
     // the weights have v's layout and length, and the CPU supports v.isa.
-    unsafe { (v.run)(s, input, w, bias, act, out, rows) }
+    unsafe { (v.run)(s, input, w, bias, act, silu, out, rows) }
 }
 
 /// Computes the same as [`dwconv`] with an explicit variant.

@@ -6,7 +6,7 @@ use std::ops::Range;
 
 /// The reference: one channel at a time, `acc += x * w` (unfused) over taps in order.
 pub(super) const VARIANT: DwVariant =
-    DwVariant { name: "f32_dwconv_c1_scalar", isa: Isa::Scalar, lanes: 1, run: dwconv };
+    DwVariant { name: "f32_dwconv_c1_scalar", isa: Isa::Scalar, lanes: 1, run: dwconv_silu };
 
 /// Reference; see [`super::dwconv`].
 pub fn dwconv(
@@ -15,6 +15,21 @@ pub fn dwconv(
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
+    out: &mut [f32],
+    rows: Range<usize>,
+) {
+    dwconv_silu(s, input, w, bias, act, false, out, rows)
+}
+
+/// Reference with the optional SiLU ([`crate::f32::silu::silu`]); see [`super::dwconv_silu`].
+#[allow(clippy::too_many_arguments)] // dwconv's arguments plus the SiLU flag
+pub fn dwconv_silu(
+    s: &DwShape,
+    input: &[f32],
+    w: &PackedDw,
+    bias: &[f32],
+    act: Activation,
+    silu: bool,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -37,7 +52,8 @@ pub fn dwconv(
                         acc += x * w.data[(ky * s.kw + kx) * c + ch];
                     }
                 }
-                out[(ri * s.ow + ox) * c + ch] = act.apply(acc + bias[ch]);
+                let y = act.apply(acc + bias[ch]);
+                out[(ri * s.ow + ox) * c + ch] = if silu { crate::f32::silu::silu(y) } else { y };
             }
         }
     }

@@ -20,12 +20,14 @@ pub(super) const VARIANT: DwVariant = DwVariant { name: "f32_dwconv_c8_wide", is
 ///
 /// # Safety
 /// None beyond the slice lengths [`super::dwconv`] checks (all accesses are bounds-checked).
+#[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn run(
     s: &DwShape,
     input: &[f32],
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
+    silu: bool,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -75,6 +77,9 @@ unsafe fn run(
                 // Compare-and-blend keeps NaN (comparisons are false), as Activation::apply does.
                 y = y.cmp_lt(lo).blend(lo, y);
                 y = y.cmp_gt(hi).blend(hi, y);
+                if silu {
+                    y = f32x8::new(y.to_array().map(crate::f32::silu::silu_wide));
+                }
                 let at = (ri * s.ow + ox) * c + ch;
                 out[at..at + n].copy_from_slice(&y.to_array()[..n]);
             }

@@ -3,7 +3,8 @@
 //!
 //! `A` is row-major `m x k` (an NHWC activation with `k` channels, batch and pixels folded
 //! into `m`), `B` is a weight matrix packed once at load time into [`PackedB`], `C` is
-//! row-major `m x n`. The epilogue is fused: bias, then residual, then activation.
+//! row-major `m x n`. The epilogue is fused: bias, then residual, then activation, then
+//! optionally SiLU (the SiLU of the variant's ISA level, see [`crate::f32::silu`]).
 //!
 //! # Variants
 //! Every kernel is listed in [`VARIANTS`]. The SIMD variants share one driver
@@ -182,21 +183,25 @@ fn transpose_nk(n: usize, k: usize, w: &[f32]) -> Vec<f32> {
     b
 }
 
-/// The fused epilogue of a GEMM: `c = act(acc + bias[j] + residual[i, j])`.
+/// The fused epilogue of a GEMM: `c = act(acc + bias[j] + residual[i, j])`, then SiLU if asked.
 #[derive(Clone, Copy, Debug)]
 pub struct Epilogue<'a> {
     /// Per-column bias of length `n`, or none.
     pub bias: Option<&'a [f32]>,
     /// Row-major `m x n` matrix added after the bias, with row stride `ldr`.
     pub residual: Option<(&'a [f32], usize)>,
-    /// Activation applied last.
+    /// Activation applied after bias and residual.
     pub act: Activation,
+    /// SiLU applied last (after `act`): [`crate::f32::silu::silu`] in the reference, the
+    /// SiLU of the variant's ISA level in the others (the same bits as
+    /// [`crate::f32::silu::silu_inplace_isa`] at that level).
+    pub silu: bool,
 }
 
 impl Epilogue<'_> {
     /// No bias, no residual, identity activation.
     pub const fn none() -> Epilogue<'static> {
-        Epilogue { bias: None, residual: None, act: Activation::None }
+        Epilogue { bias: None, residual: None, act: Activation::None, silu: false }
     }
 }
 
@@ -341,6 +346,8 @@ struct TileArgs {
     /// Clamp bounds of the activation.
     lo: f32,
     hi: f32,
+    /// SiLU after the clamp.
+    silu: bool,
     /// Software prefetch: `pf_lines` cache lines (16 values apart) from `pf`, one per K step
     /// (kernels may ignore it). Only a hint: the lines need not be valid memory.
     pf: *const f32,
@@ -432,6 +439,7 @@ unsafe fn drive(
                 ldr,
                 lo,
                 hi,
+                silu: epi.silu,
                 pf: pf.0,
                 pf_lines: pf.1,
             };

@@ -21,7 +21,7 @@ pub fn pack(k: usize, n: usize, b: &[f32]) -> Vec<f32> {
     b[..k * n].to_vec()
 }
 
-/// Reference `C = act(A · B + bias + residual)`; see [`super::gemm`].
+/// Reference `C = act(A · B + bias + residual)` (then SiLU); see [`super::gemm`].
 pub fn gemm(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: usize, epi: &Epilogue) {
     let (k, n) = (b.k, b.n);
     for i in 0..m {
@@ -36,7 +36,8 @@ pub fn gemm(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: us
             if let Some((r, ldr)) = epi.residual {
                 acc += r[i * ldr + j];
             }
-            c[i * ldc + j] = epi.act.apply(acc);
+            let y = epi.act.apply(acc);
+            c[i * ldc + j] = if epi.silu { crate::f32::silu::silu(y) } else { y };
         }
     }
 }
@@ -53,7 +54,8 @@ mod tests {
         let bias = [0.5, -3.0];
         let res = [0.0, 0.0, -7.0, 1.0];
         let mut c = [0.0; 4];
-        let epi = Epilogue { bias: Some(&bias), residual: Some((&res, 2)), act: Activation::Relu6 };
+        let epi =
+            Epilogue { bias: Some(&bias), residual: Some((&res, 2)), act: Activation::Relu6, silu: false };
         gemm(2, &a, 2, &b, &mut c, 2, &epi);
         assert_eq!(c, [5.5, 0.0, 4.5, 0.0]);
     }

@@ -120,6 +120,9 @@ unsafe fn tile_m<const MR: usize>(t: &TileArgs) {
             // Compare-and-blend keeps NaN (comparisons are false), as Activation::apply does.
             y = y.cmp_lt(lo).blend(lo, y);
             y = y.cmp_gt(hi).blend(hi, y);
+            if t.silu {
+                y = f32x8::new(y.to_array().map(crate::f32::silu::silu_wide));
+            }
             store(t.c.add(i * t.ldc), nc, y);
         }
     }
