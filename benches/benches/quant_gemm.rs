@@ -47,7 +47,10 @@ fn bench_qgemm(c: &mut Criterion) {
         let w: Vec<i8> = bytes(n * k, 2).into_iter().map(|x| x.max(-127)).collect();
         let bias: Vec<i32> = bytes(n, 3).into_iter().map(|x| x as i32 * 100).collect();
         let real: Vec<f64> = (0..n).map(|j| 1e-3 * (1.0 + (j % 7) as f64 / 7.0)).collect();
-        let requant = Requant::new(&real, -3, -128, 127, Rounding::Double);
+        // Expansions end in ReLU6, whose int8 output has zp = -128 (range [0, 6]);
+        // projections are linear.
+        let zp_out = if n > k { -128 } else { -3 };
+        let requant = Requant::new(&real, zp_out, -128, 127, Rounding::Double);
         let q = |zp| QuantParams { scale: 0.05, zero_point: zp };
         let params = AddParams::new(
             q(-3),

@@ -615,22 +615,30 @@ impl Mq {
     }
 
     /// [`Mq::apply`] in mode `MODE` (one of [`DOUBLE`], [`SINGLE`], [`SINGLE_CLAMP`],
-    /// [`DOUBLE_EXACT`]): valid for this vector when `MODE` is its own mode, or `SINGLE_CLAMP`
-    /// for a single-rounding vector, or `DOUBLE_EXACT` for an unfolded double-rounding one.
+    /// [`DOUBLE_EXACT`], [`DOUBLE_POS`]): valid for this vector when `MODE` is its own mode, or
+    /// `SINGLE_CLAMP` for a single-rounding vector, or `DOUBLE_EXACT` for an unfolded
+    /// double-rounding one, or `DOUBLE_POS` for a `Double` one whose results are clamped from
+    /// `zp_out` up.
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx512vnni")]
     fn apply_as<const MODE: u8>(&self, x: __m512i) -> __m512i {
         // Even int32 lanes of the 64-bit lanes `e` and `o` (o holds the odd input lanes).
         let idx = _mm512_setr_epi32(0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30);
         match MODE {
-            DOUBLE => {
+            DOUBLE | DOUBLE_POS => {
                 let x = if self.shl { _mm512_sllv_epi32(x, self.lsh) } else { x };
                 let pe = _mm512_mul_epi32(x, self.m);
                 let po = _mm512_mul_epi32(_mm512_shuffle_epi32::<0xF5>(x), self.m_odd);
-                // K or K - D by the sign of p, selected bitwise (0xCA: a ? b : c); vector ops
-                // only, as mask-register compares and masked adds cost twice as much here.
-                let ke = _mm512_ternarylogic_epi64::<0xCA>(_mm512_srai_epi64::<63>(pe), self.kn_e, self.k_e);
-                let ko = _mm512_ternarylogic_epi64::<0xCA>(_mm512_srai_epi64::<63>(po), self.kn_o, self.k_o);
+                let (ke, ko) = if MODE == DOUBLE_POS {
+                    (self.k_e, self.k_o)
+                } else {
+                    // K or K - D by the sign of p, selected bitwise (0xCA: a ? b : c); vector
+                    // ops only, as mask-register compares and masked adds cost twice as much.
+                    (
+                        _mm512_ternarylogic_epi64::<0xCA>(_mm512_srai_epi64::<63>(pe), self.kn_e, self.k_e),
+                        _mm512_ternarylogic_epi64::<0xCA>(_mm512_srai_epi64::<63>(po), self.kn_o, self.k_o),
+                    )
+                };
                 let qe = _mm512_srav_epi64(_mm512_add_epi64(pe, ke), self.s_e);
                 let qo = _mm512_srav_epi64(_mm512_add_epi64(po, ko), self.s_o);
                 _mm512_permutex2var_epi32(qe, idx, qo)
@@ -673,6 +681,11 @@ const DOUBLE: u8 = 0;
 const SINGLE: u8 = 1;
 const SINGLE_CLAMP: u8 = 2;
 const DOUBLE_EXACT: u8 = 3;
+/// [`DOUBLE`] with the constant of a non-negative product for every lane, for panels whose
+/// output clamp starts at or above `zp_out` (ReLU, ReLU6): a negative `x` gives a result of
+/// at most 0 with either constant (`M > 0`, so `t <= 0`, and the rounding of `t <= 0` stays
+/// `<= 0`), and the clamp maps every result `<= 0` to `act_min`. Saves the sign selection.
+const DOUBLE_POS: u8 = 4;
 
 /// The fused ADD (`AddParams::apply`) for 16 lanes.
 struct AddK {
@@ -832,6 +845,7 @@ impl<'a, const NV: usize> QCols<'a, NV> {
             Rounding::Single if clamp => SINGLE_CLAMP,
             Rounding::Single => SINGLE,
             Rounding::Double if exact => DOUBLE_EXACT,
+            Rounding::Double if rq.act_min >= rq.zp_out => DOUBLE_POS,
             Rounding::Double => DOUBLE,
         };
         let store = if p.ncols >= 64 { !0 } else { (1u64 << p.ncols) - 1 };
@@ -879,6 +893,8 @@ impl<'a, const NV: usize> QCols<'a, NV> {
             match (self.mode, self.fold, am) {
                 (DOUBLE, true, ADD_NONE) => self.rows::<DOUBLE, true, ADD_NONE>(args),
                 (DOUBLE, false, ADD_NONE) => self.rows::<DOUBLE, false, ADD_NONE>(args),
+                (DOUBLE_POS, true, ADD_NONE) => self.rows::<DOUBLE_POS, true, ADD_NONE>(args),
+                (DOUBLE_POS, false, ADD_NONE) => self.rows::<DOUBLE_POS, false, ADD_NONE>(args),
                 (SINGLE, true, ADD_NONE) => self.rows::<SINGLE, true, ADD_NONE>(args),
                 (SINGLE, false, ADD_NONE) => self.rows::<SINGLE, false, ADD_NONE>(args),
                 (SINGLE_CLAMP, _, ADD_NONE) => self.rows::<SINGLE_CLAMP, false, ADD_NONE>(args),
@@ -886,12 +902,14 @@ impl<'a, const NV: usize> QCols<'a, NV> {
                 // Residual layers: the common pairings with the add in the same rounding.
                 (DOUBLE, true, DOUBLE) => self.rows::<DOUBLE, true, DOUBLE>(args),
                 (DOUBLE, false, DOUBLE) => self.rows::<DOUBLE, false, DOUBLE>(args),
+                (DOUBLE_POS, true, DOUBLE) => self.rows::<DOUBLE_POS, true, DOUBLE>(args),
+                (DOUBLE_POS, false, DOUBLE) => self.rows::<DOUBLE_POS, false, DOUBLE>(args),
                 (SINGLE, true, SINGLE_CLAMP) => self.rows::<SINGLE, true, SINGLE_CLAMP>(args),
                 (SINGLE, false, SINGLE_CLAMP) => self.rows::<SINGLE, false, SINGLE_CLAMP>(args),
                 (SINGLE_CLAMP, _, SINGLE_CLAMP) => self.rows::<SINGLE_CLAMP, false, SINGLE_CLAMP>(args),
                 // Anything else with an add: the add picks its modes per call.
-                (DOUBLE, true, _) => self.rows::<DOUBLE, true, ADD_DYNAMIC>(args),
-                (DOUBLE, false, _) => self.rows::<DOUBLE, false, ADD_DYNAMIC>(args),
+                (DOUBLE | DOUBLE_POS, true, _) => self.rows::<DOUBLE, true, ADD_DYNAMIC>(args),
+                (DOUBLE | DOUBLE_POS, false, _) => self.rows::<DOUBLE, false, ADD_DYNAMIC>(args),
                 (SINGLE, true, _) => self.rows::<SINGLE, true, ADD_DYNAMIC>(args),
                 (SINGLE, false, _) => self.rows::<SINGLE, false, ADD_DYNAMIC>(args),
                 (SINGLE_CLAMP, _, _) => self.rows::<SINGLE_CLAMP, false, ADD_DYNAMIC>(args),
@@ -1045,6 +1063,8 @@ unsafe fn try_fused<const NV: usize>(
                 match (q.mode, q.fold) {
                     (DOUBLE, true) => fused::<$r, $nv, DOUBLE, true>(q, p, i0, init, c, ldc),
                     (DOUBLE, false) => fused::<$r, $nv, DOUBLE, false>(q, p, i0, init, c, ldc),
+                    (DOUBLE_POS, true) => fused::<$r, $nv, DOUBLE_POS, true>(q, p, i0, init, c, ldc),
+                    (DOUBLE_POS, false) => fused::<$r, $nv, DOUBLE_POS, false>(q, p, i0, init, c, ldc),
                     (SINGLE, true) => fused::<$r, $nv, SINGLE, true>(q, p, i0, init, c, ldc),
                     (SINGLE, false) => fused::<$r, $nv, SINGLE, false>(q, p, i0, init, c, ldc),
                     _ => return false,
