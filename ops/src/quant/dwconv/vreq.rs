@@ -53,6 +53,9 @@ mod x86 {
         single: bool,
         /// The lanes allow [`Req512::apply_fast`] (see there).
         pub(crate) fast: bool,
+        /// Double rounding whose clamp starts at or above `zp_out`: `apply_fast` skips the
+        /// sign correction (see [`Fast512::sign_free`]).
+        pos: bool,
         f_c_e: __m512i,
         f_c_o: __m512i,
         f_corr_e: __m512i,
@@ -112,6 +115,7 @@ mod x86 {
                 clamp64: false,
                 single: false,
                 fast: false,
+                pos: false,
                 f_c_e: z,
                 f_c_o: z,
                 f_corr_e: z,
@@ -232,6 +236,7 @@ mod x86 {
                 clamp64: shl || sat != 0,
                 single,
                 fast,
+                pos: !single && r.act_min >= r.zp_out,
                 f_c_e: c_e,
                 f_c_o: c_o,
                 f_corr_e: corr_e,
@@ -259,7 +264,7 @@ mod x86 {
             let pe = _mm512_mul_epi32(x, self.m);
             let po = _mm512_mul_epi32(_mm512_srli_epi64(x, 32), self.m_odd);
             let (mut se, mut so) = (_mm512_add_epi64(pe, self.f_c_e), _mm512_add_epi64(po, self.f_c_o));
-            if !self.single {
+            if !self.single && !self.pos {
                 let t = _mm512_set1_epi64(-(1 << 30));
                 let ke = _mm512_cmplt_epi64_mask(pe, t);
                 let ko = _mm512_cmplt_epi64_mask(po, t);
@@ -359,6 +364,14 @@ mod x86 {
         /// See [`Fast512::BOUND`].
         pub(crate) const BOUND52: u32 = 1 << 19;
 
+        /// True when double rounding may skip its sign term: the clamp starts at or above
+        /// `zp_out` (ReLU, ReLU6), and a negative accumulator gives `t <= 0`, so a result of at
+        /// most `zp_out` with either constant, which the clamp lifts to `act_min`. Callers then
+        /// apply the form without the `[acc ≥ 0]` term (`apply::<false>`, `apply52::<false>`).
+        pub(crate) fn sign_free(r: &Requant) -> bool {
+            r.rounding == Rounding::Double && r.act_min >= r.zp_out
+        }
+
         /// What the caller adds (wrapping) to its bias.
         pub(crate) fn offset(&self) -> i32 {
             if self.ifma {
@@ -404,8 +417,11 @@ mod x86 {
             let e_pos = _mm512_cmpgt_epi32_mask(e, zero);
             // (low dword, high dword) of B per lane.
             let (b_lo, b_hi, cnt) = if r.rounding == Rounding::Double {
+                // Sign-free (see `sign_free`): H = 2^(e−1) + zp · 2^e, applied without the
+                // `[acc ≥ 0]` term (the caller runs the single-rounding form of `apply`).
+                let half = _mm512_maskz_sllv_epi32(e_pos, one, _mm512_sub_epi32(e, one));
                 let half_m1 =
-                    _mm512_maskz_sub_epi32(e_pos, _mm512_sllv_epi32(one, _mm512_sub_epi32(e, one)), one);
+                    if Self::sign_free(r) { half } else { _mm512_maskz_sub_epi32(e_pos, half, one) };
                 let bit = _mm512_set1_epi32(if ifma { 19 } else { 31 });
                 let cnt = _mm512_mask_blend_epi32(e_pos, _mm512_set1_epi32(32), bit);
                 (_mm512_set1_epi32(i32::MIN), _mm512_add_epi32(half_m1, zp_e), cnt)

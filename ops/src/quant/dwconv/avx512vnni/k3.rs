@@ -119,7 +119,8 @@ pub(super) unsafe fn run(
     let lo = _mm512_set1_epi8(rq.act_min as i8);
     let hi = _mm512_set1_epi8(rq.act_max as i8);
     let k255 = _mm512_set1_epi32(255);
-    let double = rq.rounding == Rounding::Double;
+    // Sign-free double rounding runs the single-rounding form (see `Fast512::sign_free`).
+    let double = rq.rounding == Rounding::Double && !Fast512::sign_free(rq);
     // What a group of 16 channels needs: the corrected bias, the upper-row weights, and
     // whether the accumulators are small enough for the IFMA form (|acc| < 2^19) or the plain
     // form (|acc| < 2^30) of the fast requantisation.
