@@ -77,8 +77,16 @@ unsafe fn layer_norm_avx2(rows: usize, c: usize, x: &[f32], g: &[f32], b: &[f32]
     layer_norm_lanes(rows, c, x, g, b, eps, out)
 }
 
+/// AVX-512 body: the same two-pass f64 statistics with explicit vectors (16 values per step,
+/// widened to two f64 vectors; masked last step), the normalisation `(x - mean) * inv` times
+/// `gamma` plus `beta` (one FMA) in f32.
+///
+/// Why: on the shared 2-core Xeon (model 167), median of 15 runs of 20, 1024 rows of 96
+/// (MobileViT-XS stage 2 tokens) take 33 us against 72 us for the auto-vectorised
+/// [`layer_norm_lanes`]; 256 x 120 10.5 against 20.9 us, 64 x 144 2.9 against 5.8 us.
+///
 /// # Safety
-/// The CPU must support AVX-512 F.
+/// The CPU must support AVX-512 F; `x` and `out` hold `rows * c` values, `g` and `b` `c`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn layer_norm_avx512(
@@ -90,7 +98,76 @@ unsafe fn layer_norm_avx512(
     eps: f32,
     out: &mut [f32],
 ) {
-    layer_norm_lanes(rows, c, x, g, b, eps, out)
+    use std::arch::x86_64::*;
+    let full = c / 16;
+    let tail = c % 16;
+    let tmask = ((1u32 << tail) - 1) as u16;
+    for r in 0..rows {
+        // SAFETY: row r spans x[r * c..(r + 1) * c] and out[r * c..(r + 1) * c] (caller); the
+        // loops read whole 16-value steps below c and the masked tail's lanes below c; g and b
+        // hold c values.
+        unsafe {
+            let xp = x.as_ptr().add(r * c);
+            let op = out.as_mut_ptr().add(r * c);
+            let widen = |v: __m512| {
+                (
+                    _mm512_cvtps_pd(_mm512_castps512_ps256(v)),
+                    _mm512_cvtps_pd(_mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(v)))),
+                )
+            };
+            let (mut s0, mut s1) = (_mm512_setzero_pd(), _mm512_setzero_pd());
+            for i in 0..full {
+                let (lo, hi) = widen(_mm512_loadu_ps(xp.add(16 * i)));
+                s0 = _mm512_add_pd(s0, lo);
+                s1 = _mm512_add_pd(s1, hi);
+            }
+            if tail > 0 {
+                let (lo, hi) = widen(_mm512_maskz_loadu_ps(tmask, xp.add(16 * full)));
+                s0 = _mm512_add_pd(s0, lo);
+                s1 = _mm512_add_pd(s1, hi);
+            }
+            let mean = _mm512_reduce_add_pd(_mm512_add_pd(s0, s1)) / c as f64;
+            let mv = _mm512_set1_pd(mean);
+            let (mut q0, mut q1) = (_mm512_setzero_pd(), _mm512_setzero_pd());
+            for i in 0..full {
+                let (lo, hi) = widen(_mm512_loadu_ps(xp.add(16 * i)));
+                let (d0, d1) = (_mm512_sub_pd(lo, mv), _mm512_sub_pd(hi, mv));
+                q0 = _mm512_fmadd_pd(d0, d0, q0);
+                q1 = _mm512_fmadd_pd(d1, d1, q1);
+            }
+            if tail > 0 {
+                let (lo, hi) = widen(_mm512_maskz_loadu_ps(tmask, xp.add(16 * full)));
+                // Masked-off lanes hold 0 - mean: leave them out.
+                let (m0, m1) = ((tmask & 0xff) as u8, (tmask >> 8) as u8);
+                let (d0, d1) = (_mm512_maskz_sub_pd(m0, lo, mv), _mm512_maskz_sub_pd(m1, hi, mv));
+                q0 = _mm512_fmadd_pd(d0, d0, q0);
+                q1 = _mm512_fmadd_pd(d1, d1, q1);
+            }
+            let var = _mm512_reduce_add_pd(_mm512_add_pd(q0, q1)) / c as f64;
+            let inv = _mm512_set1_ps((1.0 / (var + eps as f64).sqrt()) as f32);
+            let m = _mm512_set1_ps(mean as f32);
+            let norm = |v: __m512, gv: __m512, bv: __m512| {
+                _mm512_fmadd_ps(_mm512_mul_ps(_mm512_sub_ps(v, m), inv), gv, bv)
+            };
+            for i in 0..full {
+                let y = norm(
+                    _mm512_loadu_ps(xp.add(16 * i)),
+                    _mm512_loadu_ps(g.as_ptr().add(16 * i)),
+                    _mm512_loadu_ps(b.as_ptr().add(16 * i)),
+                );
+                _mm512_storeu_ps(op.add(16 * i), y);
+            }
+            if tail > 0 {
+                let at = 16 * full;
+                let y = norm(
+                    _mm512_maskz_loadu_ps(tmask, xp.add(at)),
+                    _mm512_maskz_loadu_ps(tmask, g.as_ptr().add(at)),
+                    _mm512_maskz_loadu_ps(tmask, b.as_ptr().add(at)),
+                );
+                _mm512_mask_storeu_ps(op.add(at), tmask, y);
+            }
+        }
+    }
 }
 
 /// [`layer_norm`] with the variant for `isa` (capped at what the CPU supports): the same f64
@@ -181,5 +258,27 @@ mod tests {
             }
         }
         assert!(ran >= 2);
+    }
+
+    #[test]
+    fn fast_variants_keep_constant_and_huge_rows_stable() {
+        use crate::Isa;
+        for isa in [Isa::Wide, Isa::Avx2, Isa::Avx512] {
+            if !isa.is_supported() {
+                continue;
+            }
+            for c in [3, 16, 17, 96, 120] {
+                let mut out = vec![9.0; c];
+                layer_norm_isa(isa, 1, c, &vec![7.0; c], &vec![2.0; c], &vec![0.5; c], 1e-5, &mut out);
+                assert!(out.iter().all(|&v| v == 0.5), "{isa:?} c={c}: {out:?}");
+                if c % 2 == 1 {
+                    // The fast variants subtract the mean in f32: |x - mean| must stay finite.
+                    continue;
+                }
+                let x: Vec<f32> = (0..c).map(|j| if j % 2 == 0 { 3e38 } else { -3e38 }).collect();
+                layer_norm_isa(isa, 1, c, &x, &vec![1.0; c], &vec![0.0; c], 1e-5, &mut out);
+                assert!(out.iter().all(|v| v.is_finite() && v.abs() < 1.1), "{isa:?} c={c}: {out:?}");
+            }
+        }
     }
 }

@@ -74,16 +74,20 @@ unsafe fn ld(mask: u16, p: *const f32) -> __m512 {
     unsafe { _mm512_maskz_loadu_ps(mask, p) }
 }
 
-/// `min(hi, max(lo, acc + bias))` stored to the lanes of `mask` at `p`.
+/// `min(hi, max(lo, acc + bias))` (just `acc + bias` unless `clamp`: without an activation the
+/// clamp is the identity) stored to the lanes of `mask` at `p`.
 ///
 /// # Safety
 /// `p` is valid for writing the lanes set in `mask`; the CPU supports AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn finish(p: *mut f32, mask: u16, acc: __m512, bias: __m512, lo: __m512, hi: __m512) {
-    // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
-    let y = _mm512_min_ps(hi, _mm512_max_ps(lo, _mm512_add_ps(acc, bias)));
+unsafe fn finish(p: *mut f32, mask: u16, acc: __m512, bias: __m512, lo: __m512, hi: __m512, clamp: bool) {
+    let mut y = _mm512_add_ps(acc, bias);
+    if clamp {
+        // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
+        y = _mm512_min_ps(hi, _mm512_max_ps(lo, y));
+    }
     // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
     unsafe { _mm512_mask_storeu_ps(p, mask, y) }
 }
@@ -135,29 +139,33 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     let (c, taps) = (s.c, kh * kw);
     let (ox_lo, ox_hi) = interior_x(s);
     let (lo, hi) = act.bounds();
+    let clamp = act != Activation::None;
     let (lo, hi) = (_mm512_set1_ps(lo), _mm512_set1_ps(hi));
     let (ip, wp, bp, op) = (input.as_ptr(), w.data.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
-    for (ri, oy) in rows.enumerate() {
-        let iy0 = (oy * s.sh) as isize - s.pad.top as isize;
-        // Kernel rows inside the image: ky0..ky1.
-        let ky0 = (-iy0).clamp(0, kh as isize) as usize;
-        let ky1 = (s.h as isize - iy0).clamp(ky0 as isize, kh as isize) as usize;
-        for ch in (0..c).step_by(L) {
-            let mask: u16 = ((1u32 << (c - ch).min(L)) - 1) as u16;
-            // SAFETY (whole group): weights hold ceil(c / 16) * taps * 16 values (checked by the
-            // caller); bias has c values and the mask limits lanes to ch..c; input rows are
-            // read only for ky in ky0..ky1 (inside the image) and input columns only for ox in
-            // the interior range (all taps inside by construction of interior_x) or after a
-            // per-tap check; outputs are pixels of the requested rows, lanes limited by mask.
+    // Channel groups outside the rows: the `kh` input rows of one group (`kh * w` lines) stay in
+    // L1 from one output row to the next, and the weights are loaded once per group.
+    for ch in (0..c).step_by(L) {
+        let mask: u16 = ((1u32 << (c - ch).min(L)) - 1) as u16;
+        // SAFETY: weights hold ceil(c / 16) * taps * 16 values (checked by the caller); bias
+        // has c values and the mask limits lanes to ch..c.
+        let (gw, bv) = unsafe { (wp.add(ch * taps), ld(mask, bp.add(ch))) };
+        let mut wv = [_mm512_setzero_ps(); MAX_TAPS];
+        if fixed {
+            for (t, x) in wv.iter_mut().enumerate().take(taps) {
+                // SAFETY: as above, tap t of the group is inside the packed weights.
+                *x = unsafe { _mm512_loadu_ps(gw.add(t * L)) };
+            }
+        }
+        for (ri, oy) in rows.clone().enumerate() {
+            let iy0 = (oy * s.sh) as isize - s.pad.top as isize;
+            // Kernel rows inside the image: ky0..ky1.
+            let ky0 = (-iy0).clamp(0, kh as isize) as usize;
+            let ky1 = (s.h as isize - iy0).clamp(ky0 as isize, kh as isize) as usize;
+            // SAFETY (whole row): input rows are read only for ky in ky0..ky1 (inside the image)
+            // and input columns only for ox in the interior range (all taps inside by
+            // construction of interior_x) or after a per-tap check; outputs are pixels of the
+            // requested rows, lanes limited by mask.
             unsafe {
-                let gw = wp.add(ch * taps);
-                let mut wv = [_mm512_setzero_ps(); MAX_TAPS];
-                if fixed {
-                    for (t, x) in wv.iter_mut().enumerate().take(taps) {
-                        *x = _mm512_loadu_ps(gw.add(t * L));
-                    }
-                }
-                let bv = ld(mask, bp.add(ch));
                 let mut ox = 0;
                 while ox < s.ow {
                     let ix0 = (ox * sw) as isize - s.pad.left as isize;
@@ -165,7 +173,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                         let rp = ip.add(ix0 as usize * c + ch);
                         let dst = op.add((ri * s.ow + ox) * c + ch);
                         let rs = s.w * c;
-                        let blk = BlockArgs { rp, iy0, ky0, ky1, rs, c, dst, mask, bv, lo, hi, silu };
+                        let blk = BlockArgs { rp, iy0, ky0, ky1, rs, c, dst, mask, bv, lo, hi, clamp, silu };
                         // Eight pixels (eight FMA chains) hide the FMA latency on 3x3 stride 1;
                         // wider taps or strides fall back to PX (register and column budget).
                         if KH == 3 && KW == 3 && SW == 1 && ox + 2 * PX <= ox_hi {
@@ -211,7 +219,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                         }
                     }
                     let dst = op.add((ri * s.ow + ox) * c + ch);
-                    finish(dst, mask, acc, bv, lo, hi);
+                    finish(dst, mask, acc, bv, lo, hi, clamp);
                     if silu {
                         silu_pixels(dst, c, 1, mask);
                     }
@@ -225,7 +233,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
 /// What [`block`] needs: the input pixel at `(0, ix0)` of the block's first column (`rp`, rows
 /// `rs` apart, the image row of kernel row `ky` is `iy0 + ky`), the valid kernel rows
 /// `ky0..ky1`, the pixel stride `c`, the output pixel `dst`, the lane mask and epilogue values
-/// (bias, clamp bounds, SiLU).
+/// (bias, clamp bounds and whether to clamp, SiLU).
 #[cfg(target_arch = "x86_64")]
 struct BlockArgs {
     rp: *const f32,
@@ -239,6 +247,7 @@ struct BlockArgs {
     bv: __m512,
     lo: __m512,
     hi: __m512,
+    clamp: bool,
     silu: bool,
 }
 
@@ -275,7 +284,7 @@ unsafe fn block<const KH: usize, const KW: usize, const SW: usize, const P: usiz
             }
         }
         for (j, a) in acc.iter().enumerate() {
-            finish(b.dst.add(j * b.c), b.mask, *a, b.bv, b.lo, b.hi);
+            finish(b.dst.add(j * b.c), b.mask, *a, b.bv, b.lo, b.hi, b.clamp);
         }
         if b.silu {
             silu_pixels(b.dst, b.c, P, b.mask);

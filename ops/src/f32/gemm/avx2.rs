@@ -124,6 +124,8 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
         }
         let lo = _mm256_set1_ps(t.lo);
         let hi = _mm256_set1_ps(t.hi);
+        // Without an activation the clamp is the identity (NaN and signed zeros included).
+        let clamp = t.lo != f32::NEG_INFINITY || t.hi != f32::INFINITY;
         let mut bias = [_mm256_setzero_ps(); NV];
         if !t.bias.is_null() {
             for (v, x) in bias.iter_mut().enumerate() {
@@ -140,7 +142,9 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
                     y = _mm256_add_ps(y, _mm256_maskload_ps(t.res.add(i * t.ldr + v * 8), mask[v]));
                 }
                 // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
-                y = _mm256_min_ps(hi, _mm256_max_ps(lo, y));
+                if clamp {
+                    y = _mm256_min_ps(hi, _mm256_max_ps(lo, y));
+                }
                 _mm256_maskstore_ps(t.c.add(i * t.ldc + v * 8), mask[v], y);
             }
         }
