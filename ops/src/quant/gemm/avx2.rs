@@ -54,12 +54,18 @@ type Tile =
     unsafe fn(rows: usize, nv: usize, a: *const i8, lda: usize, k: usize, b: *const u8, acc: *mut i32);
 
 /// See [`super::PanelFn`]: the AVX2 int16 variant (one vector per panel, 4-row tiles).
+///
+/// # Safety
+/// As [`super::PanelFn`]; the CPU supports AVX2.
 unsafe fn panel_i16(p: &PanelArgs, out: &Out) {
     // SAFETY: forwarded preconditions; the CPU supports AVX2 (caller).
     unsafe { panel_nv::<1>(p, out, 4, tile_i16) }
 }
 
 /// See [`super::PanelFn`]: the AVX-VNNI variant (12x8 and 6x16 tiles).
+///
+/// # Safety
+/// As [`super::PanelFn`]; the CPU supports AVX2 and AVX-VNNI.
 unsafe fn panel_vnni(p: &PanelArgs, out: &Out) {
     // SAFETY: forwarded preconditions; the CPU supports AVX2 and AVX-VNNI (caller).
     unsafe {

@@ -301,6 +301,9 @@ fn fold_34(s: &[__m512i; 4]) -> __m512i {
 }
 
 /// See [`super::PanelFn`].
+///
+/// # Safety
+/// As [`super::PanelFn`]; the CPU supports AVX-512 F/BW/VL/DQ and VNNI.
 unsafe fn panel(p: &PanelArgs, out: &Out) {
     // SAFETY: forwarded preconditions; the CPU supports this file's features (caller).
     unsafe {
@@ -372,6 +375,8 @@ impl<const NV: usize> Finish<NV> for QCols<'_, NV> {
     fn colterm(&self) -> &[__m512i; NV] {
         &self.colterm
     }
+    /// # Safety
+    /// As [`Finish::finish`].
     unsafe fn finish(
         &self,
         acc: &AccBuf,
@@ -384,6 +389,8 @@ impl<const NV: usize> Finish<NV> for QCols<'_, NV> {
         // SAFETY: forwarded; the CPU supports this file's features (callers are such code).
         unsafe { QCols::finish(self, acc, rows, rowterm, i0, c, ldc) }
     }
+    /// # Safety
+    /// As [`Finish::fused_tile`].
     unsafe fn fused_tile(
         &self,
         rows: usize,
@@ -403,6 +410,8 @@ impl<const NV: usize> Finish<NV> for FCols<'_, NV> {
     fn colterm(&self) -> &[__m512i; NV] {
         &self.colterm
     }
+    /// # Safety
+    /// As [`Finish::finish`].
     unsafe fn finish(
         &self,
         acc: &AccBuf,
@@ -1283,6 +1292,10 @@ impl Drop for TileGuard {
 }
 
 /// See [`super::PanelFn`].
+///
+/// # Safety
+/// As [`super::PanelFn`]; the CPU supports AVX-512 VNNI and AMX-INT8 and the tile permission
+/// is granted.
 unsafe fn panel_amx(p: &PanelArgs, out: &Out) {
     // SAFETY: forwarded preconditions; the CPU supports AVX-512 VNNI and AMX-INT8 and the
     // permission was granted (the variant's is_supported, checked by qgemm).

@@ -49,6 +49,9 @@ pub(super) const CONVERT: Q16Variant = Q16Variant {
 // 64-bit helpers AVX2 lacks
 
 /// Arithmetic right shift of int64 lanes by per-lane counts in `[0, 63]`.
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn srav64(v: __m256i, cnt: __m256i) -> __m256i {
     let sign = _mm256_cmpgt_epi64(_mm256_setzero_si256(), v);
@@ -56,6 +59,9 @@ unsafe fn srav64(v: __m256i, cnt: __m256i) -> __m256i {
 }
 
 /// Arithmetic right shift of int64 lanes by one count in `[0, 63]`.
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn sra64(v: __m256i, cnt: __m128i) -> __m256i {
     let sign = _mm256_cmpgt_epi64(_mm256_setzero_si256(), v);
@@ -63,6 +69,9 @@ unsafe fn sra64(v: __m256i, cnt: __m128i) -> __m256i {
 }
 
 /// `min(max(v, lo), hi)` on int64 lanes.
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn clamp64(v: __m256i, lo: __m256i, hi: __m256i) -> __m256i {
     let v = _mm256_blendv_epi8(v, lo, _mm256_cmpgt_epi64(lo, v));
@@ -82,6 +91,9 @@ struct Rq8 {
 }
 
 /// Lane mask of the first `n` (<= 8) int32 lanes.
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn mask8(n: usize) -> __m256i {
     _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
@@ -129,6 +141,9 @@ unsafe fn rq_params(rq: &Requant, ch0: usize, nv: usize) -> Rq8 {
 
 /// `clamp((x · M' + 2^(t − 1)) >> t)` on 4 int64 lanes (exact for `|x| < 2^47`, `0 <= M' <
 /// 2^15`, `t ∈ [1, 46]`).
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn rq4(x: __m256i, mr: __m256i, tot: __m256i, lo: __m256i, hi: __m256i) -> __m256i {
     let one = _mm256_set1_epi64x(1);
@@ -141,6 +156,9 @@ unsafe fn rq4(x: __m256i, mr: __m256i, tot: __m256i, lo: __m256i, hi: __m256i) -
 }
 
 /// True when some lane has `|x| >= 2^47`.
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn out_of_range(x: __m256i) -> bool {
     let t = _mm256_srli_epi64::<48>(_mm256_add_epi64(x, _mm256_set1_epi64x(1 << 47)));
@@ -148,6 +166,9 @@ unsafe fn out_of_range(x: __m256i) -> bool {
 }
 
 /// Requantizes 8 int64 lanes to 8 int32 lanes, or `None` when a lane is out of range.
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn requant8(x0: __m256i, x1: __m256i, p: &Rq8) -> Option<__m256i> {
     if out_of_range(x0) || out_of_range(x1) {
@@ -162,6 +183,9 @@ unsafe fn requant8(x0: __m256i, x1: __m256i, p: &Rq8) -> Option<__m256i> {
 }
 
 /// `clamp((p + rnd) >> cnt, i32::MIN, i32::MAX)` on int64 lanes.
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn single_lanes(p: __m256i, rnd: __m256i, cnt: __m128i) -> __m256i {
     let lo = _mm256_set1_epi64x(i32::MIN as i64);
@@ -171,6 +195,9 @@ unsafe fn single_lanes(p: __m256i, rnd: __m256i, cnt: __m128i) -> __m256i {
 
 /// `MultiplyByQuantizedMultiplier` (int32, uniform `m`, `shift ∈ [-31, 30]`) on 8 lanes,
 /// bit-identical to [`crate::quant::requant::mbqm`].
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn mbqm8(x: __m256i, m: i32, shift: i32, rounding: Rounding) -> __m256i {
     let mv = _mm256_set1_epi32(m);
@@ -212,6 +239,9 @@ unsafe fn mbqm8(x: __m256i, m: i32, shift: i32, rounding: Rounding) -> __m256i {
 }
 
 /// TFLite int16 ADD ([`AddParams::apply`], zero points 0, `left_shift` 15) on 8 lanes.
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn add8(y: __m256i, r: __m256i, p: &AddParams) -> __m256i {
     let a = mbqm8(_mm256_slli_epi32::<15>(y), p.mul_a.0, p.mul_a.1, p.rounding);
@@ -489,6 +519,9 @@ unsafe fn dw(call: &DwCall, out: &mut [i16]) {
 // Quantize / dequantize
 
 /// [`QuantParams::quantize`] to int16 of 4 floats (see the AVX-512 twin).
+///
+/// # Safety
+/// The CPU supports AVX2 (inlined into AVX2 kernels).
 #[inline(always)]
 unsafe fn quantize4(v: __m128, scale: __m256d, zp: __m256d, zp_nan: __m256d) -> __m128i {
     let d = _mm256_div_pd(_mm256_cvtps_pd(v), scale);

@@ -139,6 +139,9 @@ unsafe fn rq_params(rq: &Requant, ch0: usize, mask: u16) -> Rq16 {
 }
 
 /// `clamp((x · M' + 2^(t − 1)) >> t)` on 8 int64 lanes (exact for `|x| < 2^47`, `t ∈ [1, 46]`).
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW (inlined into AVX-512 kernels).
 #[inline(always)]
 unsafe fn rq8(x: __m512i, mr: __m512i, tot: __m512i, lo: __m512i, hi: __m512i) -> __m512i {
     let one = _mm512_set1_epi64(1);
@@ -149,12 +152,18 @@ unsafe fn rq8(x: __m512i, mr: __m512i, tot: __m512i, lo: __m512i, hi: __m512i) -
 }
 
 /// Lanes with `|x| >= 2^47` (outside the exact int64 evaluation).
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW (inlined into AVX-512 kernels).
 #[inline(always)]
 unsafe fn out_of_range(x: __m512i) -> u8 {
     _mm512_cmpge_epu64_mask(_mm512_add_epi64(x, _mm512_set1_epi64(1 << 47)), _mm512_set1_epi64(1 << 48))
 }
 
 /// Requantizes 16 int64 lanes to 16 int32 lanes, or `None` when a lane is out of range.
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW (inlined into AVX-512 kernels).
 #[inline(always)]
 unsafe fn requant16(x0: __m512i, x1: __m512i, p: &Rq16) -> Option<__m512i> {
     if out_of_range(x0) | out_of_range(x1) != 0 {
@@ -167,6 +176,9 @@ unsafe fn requant16(x0: __m512i, x1: __m512i, p: &Rq16) -> Option<__m512i> {
 
 /// `MultiplyByQuantizedMultiplier` (int32, uniform `m`, `shift ∈ [-31, 30]`) on 16 lanes,
 /// bit-identical to [`crate::quant::requant::mbqm`].
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW (inlined into AVX-512 kernels).
 #[inline(always)]
 unsafe fn mbqm16(x: __m512i, m: i32, shift: i32, rounding: Rounding) -> __m512i {
     let mv = _mm512_set1_epi32(m);
@@ -210,6 +222,9 @@ unsafe fn mbqm16(x: __m512i, m: i32, shift: i32, rounding: Rounding) -> __m512i 
 }
 
 /// `clamp((p + rnd) >> cnt, i32::MIN, i32::MAX)` on int64 lanes.
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW (inlined into AVX-512 kernels).
 #[inline(always)]
 unsafe fn single_lanes(p: __m512i, rnd: __m512i, cnt: __m128i) -> __m512i {
     let lo = _mm512_set1_epi64(i32::MIN as i64);
@@ -218,6 +233,9 @@ unsafe fn single_lanes(p: __m512i, rnd: __m512i, cnt: __m128i) -> __m512i {
 }
 
 /// TFLite int16 ADD ([`AddParams::apply`], zero points 0, `left_shift` 15) on 16 lanes.
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW (inlined into AVX-512 kernels).
 #[inline(always)]
 unsafe fn add16(y: __m512i, r: __m512i, p: &AddParams) -> __m512i {
     let a = mbqm16(_mm512_slli_epi32::<15>(y), p.mul_a.0, p.mul_a.1, p.rounding);
@@ -289,6 +307,9 @@ unsafe fn gemm_vnni(call: &GemmCall, c: &mut [i16], ldc: usize) {
 }
 
 /// `acc + a · b` on int16 pairs into int32 lanes.
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW, and AVX-512 VNNI when `VNNI` (inlined into such kernels).
 #[inline(always)]
 unsafe fn dot<const VNNI: bool>(acc: __m512i, a: __m512i, b: __m512i) -> __m512i {
     if VNNI {
@@ -535,6 +556,9 @@ struct QuantV {
 
 /// [`QuantParams::quantize`] to int16 of 8 floats: `x / scale` in f64, half-away rounding,
 /// `+ zp`, clamp, NaN to the (clamped) zero point.
+///
+/// # Safety
+/// The CPU supports AVX-512 F/BW (inlined into AVX-512 kernels).
 #[inline(always)]
 unsafe fn quantize8(v: __m256, p: &QuantV) -> __m256i {
     let d = _mm512_div_pd(_mm512_cvtps_pd(v), p.scale);
