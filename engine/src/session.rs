@@ -501,6 +501,17 @@ pub(crate) fn split_io<'a, T>(
 /// height: 6, 8, 12), so chunks do not end in partial tiles.
 pub(crate) const GEMM_ROW_ALIGN: usize = 24;
 
+/// Row alignment of a GEMM of `m` rows split over `threads`: [`GEMM_ROW_ALIGN`], or 4 when
+/// whole 24-row chunks would leave the threads unbalanced (a 7x7 layer's 49 rows would split
+/// 48 + 1); the tiles of a short chunk are balanced by the kernel.
+fn gemm_row_align(m: usize, threads: usize) -> usize {
+    if m >= 16 * GEMM_ROW_ALIGN * threads.max(1) {
+        GEMM_ROW_ALIGN
+    } else {
+        4
+    }
+}
+
 /// Calls `f(rows, out_chunk)` over disjoint chunks of `rows` rows of `row_len` values,
 /// in parallel when a pool exists: about `per_thread` chunks per thread, each a multiple of
 /// `align` rows.
@@ -560,7 +571,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
             let ConvWeights::Pointwise(b) = &c.weights else { return };
             let k = c.cin;
             let nn = c.cout;
-            for_rows(pool, threads, 1, m, nn, GEMM_ROW_ALIGN, out, |rows, o| {
+            for_rows(pool, threads, 1, m, nn, gemm_row_align(m, threads), out, |rows, o| {
                 let epi = gemm::Epilogue {
                     bias: Some(&c.bias),
                     residual: res.map(|r| (&r[rows.start * nn..rows.end * nn], nn)),
