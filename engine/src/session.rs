@@ -501,14 +501,14 @@ pub(crate) fn split_io<'a, T>(
 /// height: 6, 8, 12), so chunks do not end in partial tiles.
 pub(crate) const GEMM_ROW_ALIGN: usize = 24;
 
-/// Row alignment of a GEMM of `m` rows split over `threads`: [`GEMM_ROW_ALIGN`], or 4 when
-/// whole 24-row chunks would leave the threads unbalanced (a 7x7 layer's 49 rows would split
-/// 48 + 1); the tiles of a short chunk are balanced by the kernel.
-fn gemm_row_align(m: usize, threads: usize) -> usize {
-    if m >= 16 * GEMM_ROW_ALIGN * threads.max(1) {
-        GEMM_ROW_ALIGN
+/// Row alignment of a GEMM of `m` rows split over `threads`: `align` (whole tiles), or 1
+/// when whole `align`-row chunks would leave the threads unbalanced (a 7x7 layer's 49 rows
+/// would split 48 + 1); the kernels balance the tiles of any chunk.
+pub(crate) fn gemm_row_align(m: usize, threads: usize, align: usize) -> usize {
+    if m >= 16 * align * threads.max(1) {
+        align
     } else {
-        4
+        1
     }
 }
 
@@ -571,7 +571,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
             let ConvWeights::Pointwise(b) = &c.weights else { return };
             let k = c.cin;
             let nn = c.cout;
-            for_rows(pool, threads, 1, m, nn, gemm_row_align(m, threads), out, |rows, o| {
+            for_rows(pool, threads, 1, m, nn, gemm_row_align(m, threads, GEMM_ROW_ALIGN), out, |rows, o| {
                 let epi = gemm::Epilogue {
                     bias: Some(&c.bias),
                     residual: res.map(|r| (&r[rows.start * nn..rows.end * nn], nn)),
@@ -686,7 +686,7 @@ fn run_hybrid(
         let oi = &mut out[img * rows * n..(img + 1) * rows * n];
         let ri = res.map(|r| &r[img * rows * n..(img + 1) * rows * n]);
         // 48: a multiple of every integer GEMM tile height (VNNI 6, AMX 16).
-        for_rows(pool, threads, 1, rows, n, 48, oi, |r, o| {
+        for_rows(pool, threads, 1, rows, n, gemm_row_align(rows, threads, 48), oi, |r, o| {
             let ep = qgemm::HybridEpilogue {
                 a_scale,
                 a_zp: 0,

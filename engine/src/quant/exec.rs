@@ -2,7 +2,7 @@
 
 use super::compile::{QBias, QLayer, QModel, QNode, QOp, QWeights};
 use crate::plan::{Plan, Shape, Step, StepGeom};
-use crate::session::{for_images, for_rows, split_io, Io};
+use crate::session::{for_images, for_rows, gemm_row_align, split_io, Io};
 use stairnet_ops::quant::{conv, dwconv, gemm, i16 as q16, pool, quantize};
 
 /// Rows per integer GEMM chunk are a multiple of this: of every integer GEMM tile height
@@ -129,7 +129,7 @@ fn run_step8(
         (QOp::Layer(l), StepGeom::Gemm { m }) => {
             let QWeights::Gemm8(b) = &l.weights else { return };
             let (k, nn) = (b.k, b.n);
-            for_rows(pool, threads, 1, m, nn, QGEMM_ROW_ALIGN, out, |rows, o| {
+            for_rows(pool, threads, 1, m, nn, gemm_row_align(m, threads, QGEMM_ROW_ALIGN), out, |rows, o| {
                 let add = match (&l.add, res) {
                     (Some(p), Some(r)) => {
                         Some(gemm::QAdd { residual: &r[rows.start * nn..rows.end * nn], ld: nn, params: p })
@@ -187,7 +187,7 @@ fn run_step16(
         (QOp::Layer(l), StepGeom::Gemm { m }) => {
             let QWeights::Gemm16(b) = &l.weights else { return };
             let (k, nn) = (b.k, b.n);
-            for_rows(pool, threads, 1, m, nn, QGEMM_ROW_ALIGN, out, |rows, o| {
+            for_rows(pool, threads, 1, m, nn, gemm_row_align(m, threads, QGEMM_ROW_ALIGN), out, |rows, o| {
                 let add = match (&l.add, res) {
                     (Some(p), Some(r)) => {
                         Some(q16::QAdd16 { residual: &r[rows.start * nn..rows.end * nn], ld: nn, params: p })
