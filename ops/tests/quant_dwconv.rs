@@ -6,7 +6,7 @@
 mod common;
 
 use common::{assert_detection_matches_cpu, Rng};
-use quant_common::assert_ran_expected;
+use quant_common::{assert_ran_expected, q8, requant, weight};
 
 #[path = "quant_common/mod.rs"]
 mod quant_common;
@@ -26,55 +26,6 @@ struct Case {
     req_kind: u8,
     rounding: Rounding,
     seed: u64,
-}
-
-/// A random int8 value, with the extremes and the zero point over-represented.
-fn q8(rng: &mut Rng, zp: i32) -> i8 {
-    match rng.below(8) {
-        0 => -128,
-        1 => 127,
-        2 => zp as i8,
-        _ => rng.next_u64() as i8,
-    }
-}
-
-fn weight(rng: &mut Rng) -> i8 {
-    match rng.below(8) {
-        0 => -127,
-        1 => 127,
-        2 => 0,
-        _ => (rng.below(255) as i32 - 127) as i8,
-    }
-}
-
-/// Random requantisation for `c` channels: real multipliers from 2^-24 to 2^3 (or, for the
-/// extreme kind, any multiplier and shift with zp_out 0), random zp_out and activation range.
-fn requant(rng: &mut Rng, c: usize, kind: u8, rounding: Rounding) -> Requant {
-    let n = if kind == 0 { 1 } else { c };
-    if kind == 2 {
-        let multiplier = (0..n)
-            .map(|_| match rng.below(6) {
-                0 => i32::MIN,
-                1 => i32::MAX,
-                2 => 1 << 30,
-                _ => rng.next_u64() as i32,
-            })
-            .collect();
-        let shift = (0..n).map(|_| rng.below(62) as i32 - 31).collect();
-        return Requant { multiplier, shift, zp_out: 0, act_min: -128, act_max: 127, rounding };
-    }
-    let real: Vec<f64> = (0..n).map(|_| 2f64.powf(rng.unit() as f64 * 13.5 - 10.5)).collect();
-    let zp_out = rng.below(256) as i32 - 128;
-    let (lo, hi) = match rng.below(3) {
-        0 => (-128, 127),
-        1 => (zp_out, 127),
-        _ => {
-            let a = rng.below(256) as i32 - 128;
-            let b = rng.below(256) as i32 - 128;
-            (a.min(b), a.max(b))
-        }
-    };
-    Requant::new(&real, zp_out, lo, hi, rounding)
 }
 
 fn check(c: &Case) -> Result<Vec<&'static str>, String> {
