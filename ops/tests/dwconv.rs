@@ -59,7 +59,7 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                         }
                     }
                     let i = (ri * s.ow + ox) * s.c + ch;
-                    // SiLU's slope is within [-0.1, 1.1], and each level's SiLU is within 3 ulp
+                    // SiLU's slope is within [-0.1, 1.1], and each level's SiLU is within 4 ulp
                     // of the reference (see `stairnet_ops::f32::silu`).
                     let tol = if c.silu {
                         1.1 * tolerance(terms, abs) + 4.0 * f32::EPSILON as f64 * want[i].abs() as f64 + 1e-35

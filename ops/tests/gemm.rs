@@ -89,7 +89,7 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                     s += d.res[i * d.ldc + j].abs() as f64;
                 }
                 let w = want[i * d.ldc + j];
-                // SiLU's slope is within [-0.1, 1.1], and each level's SiLU is within 3 ulp of
+                // SiLU's slope is within [-0.1, 1.1], and each level's SiLU is within 4 ulp of
                 // the reference (see `stairnet_ops::f32::silu`).
                 let tol = if c.silu {
                     1.1 * tolerance(c.k, s) + 4.0 * f32::EPSILON as f64 * w.abs() as f64 + 1e-35

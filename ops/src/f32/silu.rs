@@ -95,49 +95,48 @@ pub(crate) fn silu256(v: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256
 
 /// AVX-512 SiLU of 16 lanes (the `Avx512` level's SiLU), 18 instructions and no division:
 ///
-/// - `exp(-x)` for `x` clamped to `[-88, 87]`: `n = round(-x log2 e)` (magic-number rounding), `r = x + n ln2` in two
-///   parts (`|r| <= ln2 / 2`), `exp(-r)` by the degree-5 minimax polynomial of XNNPACK's `p5`
-///   exp kernels (about 1 ulp), scaled by `2^n` with `vscalefps`;
-/// - `x / d` with `d = 1 + exp(-x)`: `vrcp14ps` (relative error below `2^-14`), `q = x r0`,
-///   then one residual correction `q + r0 (x - d q)` (error about `2^-28` plus rounding);
-/// - `vfixupimmps` on `x`: `+inf -> +inf`, `-inf -> -0`, `±0 -> x`, NaN -> quiet NaN.
+/// - `exp(-x)` for `x` clamped to `[-88, 87]`: `n = round(-x log2 e)` (magic-number rounding),
+///   `r = x + n ln2` with one rounded `ln2` (`|r| <= ln2 / 2`; the constant's error adds up to
+///   `|n| * 1.9e-9` to `r`, under 1.5 ulp of `exp` at `|n| = 127`), `exp(-r)` by the degree-5
+///   minimax polynomial of XNNPACK's `p5` exp kernels (about 1 ulp), scaled by `2^n` with
+///   `vscalefps`;
+/// - `1 / d` with `d = 1 + exp(-x)`: `vrcp14ps` (relative error below `2^-14`) and one
+///   Newton-Raphson step (error about `2^-28` plus rounding), times `max(x, -88)`.
 ///
-/// Measured against the libm reference [`silu`] on 2^24 values in `[-100, 100]` plus edge
-/// values: within 3 ulp (`|y - silu(x)| <= 3 eps |silu(x)|`), below `1e-36` for `x < -88`.
-/// Measured on the shared 2-core Xeon (model 167), in place over 114,688 values in L2: 31 us
-/// against 36 us for the previous version (degree-6 polynomial, `vdivps`).
+/// The lower clamp serves both: `x = -inf` (and any `x < -88`) gives `-88 / (1 + e^88)`, about
+/// `-5.3e-37` where the exact value lies in `(-5.3e-37, 0]`; `+inf` gives `+inf`, NaN stays NaN,
+/// `-0` stays `-0`. Against the libm reference [`silu`] on 2^24 values in `[-100, 100]`
+/// (`|y - silu(x)| <= k eps |silu(x)|`): `k = 2.6` for `x >= -20`, `k = 3.6` for `x >= -87`
+/// (where `|silu(x)| < 1e-30`), below `6e-37` apart under that. Measured on the shared 2-core
+/// Xeon (model 167), in place over 114,688 values in L2: 27 us against 36 us for the previous
+/// version (degree-6 polynomial, two-part `ln2`, `vdivps`).
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx512f")]
 pub(crate) fn silu512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
-    // ln2 split so that n * LN2_HI is exact for |n| < 256.
-    const LN2_HI: f32 = 0.693_145_75; // 0x1.62E400p-1
-    const LN2_LO: f32 = 1.428_606_8e-6; // 0x1.7F7D1Cp-20
-                                        // exp(-r) = 1 + r (C1 + r (C2 + r (C3 + r (C4 + r C5)))), minimax on |r| <= ln2 / 2.
-    const C1: f32 = -0.999_999_7; // -0x1.FFFFF6p-1
-    const C2: f32 = 0.499_991_5; // 0x1.FFFDC6p-2
-    const C3: f32 = -0.166_676_52; // -0x1.555A80p-3
-    const C4: f32 = 0.041_897_822; // 0x1.573A1Ap-5
-    const C5: f32 = -0.008_289_291; // -0x1.0F9F9Cp-7
-                                    // Token table of vfixupimmps (4 bits per class of x): QNaN/SNaN -> QNaN(x) (2), zero -> x
-                                    // (1), -inf -> -0 (7), +inf -> +inf (5), everything else keeps the computed value (0).
-    const FIXUP: i32 = 0x0057_0122;
-    let xc = _mm512_min_ps(_mm512_set1_ps(87.0), _mm512_max_ps(_mm512_set1_ps(-88.0), x));
+    // exp(-r) = 1 + r (C1 + r (C2 + r (C3 + r (C4 + r C5)))), minimax on |r| <= ln2 / 2:
+    // -0x1.FFFFF6p-1, 0x1.FFFDC6p-2, -0x1.555A80p-3, 0x1.573A1Ap-5, -0x1.0F9F9Cp-7.
+    const C1: f32 = -0.999_999_7;
+    const C2: f32 = 0.499_991_5;
+    const C3: f32 = -0.166_676_52;
+    const C4: f32 = 0.041_897_822;
+    const C5: f32 = -0.008_289_291;
+    // max(lo, x) / min(hi, x) return x when x is NaN.
+    let xl = _mm512_max_ps(_mm512_set1_ps(-88.0), x);
+    let xc = _mm512_min_ps(_mm512_set1_ps(87.0), xl);
     // Adding 1.5 * 2^23 rounds to an integer (one rounding of the exact product).
     let magic = _mm512_set1_ps(12_582_912.0);
     let n = _mm512_sub_ps(_mm512_fmadd_ps(xc, _mm512_set1_ps(-std::f32::consts::LOG2_E), magic), magic);
-    let r = _mm512_fmadd_ps(n, _mm512_set1_ps(LN2_HI), xc);
-    let r = _mm512_fmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+    let r = _mm512_fmadd_ps(n, _mm512_set1_ps(std::f32::consts::LN_2), xc);
     let mut p = _mm512_fmadd_ps(_mm512_set1_ps(C5), r, _mm512_set1_ps(C4));
     for c in [C3, C2, C1, 1.0] {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
     }
     let d = _mm512_add_ps(_mm512_scalef_ps(p, n), _mm512_set1_ps(1.0));
     let r0 = _mm512_rcp14_ps(d);
-    let q = _mm512_mul_ps(x, r0);
-    let y = _mm512_fmadd_ps(r0, _mm512_fnmadd_ps(d, q, x), q);
-    _mm512_fixupimm_ps::<0>(y, x, _mm512_set1_epi32(FIXUP))
+    let r1 = _mm512_fmadd_ps(r0, _mm512_fnmadd_ps(d, r0, _mm512_set1_ps(1.0)), r0);
+    _mm512_mul_ps(xl, r1)
 }
 
 /// AVX2 pass: 8 lanes per step, the masked last step through the same function.
@@ -192,7 +191,8 @@ unsafe fn silu_avx512(x: &mut [f32]) {
 }
 
 /// [`silu_inplace`] with the SiLU of `isa` (capped at what the CPU supports); above `Scalar`
-/// the polynomial `exp` is used (within a few ulp of the reference).
+/// the polynomial `exp` is used (within 4 ulp of the reference; at `Avx512`, `x < -88` and
+/// `-inf` give about `-5.3e-37` instead of values in `(-5.3e-37, 0]`, see `silu512`).
 pub fn silu_inplace_isa(isa: Isa, x: &mut [f32]) {
     match isa.min(Isa::detect()) {
         Isa::Scalar => silu_inplace(x),

@@ -80,9 +80,9 @@ unsafe fn finish(p: *mut f32, mask: __m256i, acc: __m256, bias: __m256, lo: __m2
     unsafe { _mm256_maskstore_ps(p, mask, y) }
 }
 
-/// SiLU in place on `n` pixels `stride` values apart from `p` (lanes of `mask`), just stored and
-/// still in L1. Kept out of line: inlined, its constants crowd the registers of the pixel
-/// blocks (the GEMM tile spilled its accumulators that way).
+/// SiLU in place on `n` pixels `stride` values apart from `p` (lanes of `mask`): one output row
+/// of one channel group, just stored and still in L1. Kept out of line: inlined, its constants
+/// crowd the registers of the pixel blocks (the GEMM tile spilled its accumulators that way).
 ///
 /// # Safety
 /// The `n` pixels are valid for reading and writing the lanes set in `mask`; the CPU supports
@@ -176,9 +176,6 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                         for (j, a) in acc.iter().enumerate() {
                             finish(op.add((ri * s.ow + ox + j) * c + ch), mask, *a, bv, lo, hi);
                         }
-                        if silu {
-                            silu_pixels(op.add((ri * s.ow + ox) * c + ch), c, PX, mask);
-                        }
                         ox += PX;
                         continue;
                     }
@@ -196,12 +193,12 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                             acc = _mm256_fmadd_ps(x, wt, acc);
                         }
                     }
-                    let dst = op.add((ri * s.ow + ox) * c + ch);
-                    finish(dst, mask, acc, bv, lo, hi);
-                    if silu {
-                        silu_pixels(dst, c, 1, mask);
-                    }
+                    finish(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi);
                     ox += 1;
+                }
+                // One call per row and group (the call clobbers the weight registers).
+                if silu {
+                    silu_pixels(op.add(ri * s.ow * c + ch), c, s.ow, mask);
                 }
             }
         }

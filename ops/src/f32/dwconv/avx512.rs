@@ -92,9 +92,9 @@ unsafe fn finish(p: *mut f32, mask: u16, acc: __m512, bias: __m512, lo: __m512, 
     unsafe { _mm512_mask_storeu_ps(p, mask, y) }
 }
 
-/// SiLU in place on `n` pixels `stride` values apart from `p` (lanes of `mask`), just stored and
-/// still in L1. Kept out of line: inlined, its constants crowd the registers of the pixel
-/// blocks (the GEMM tile spilled its accumulators that way).
+/// SiLU in place on `n` pixels `stride` values apart from `p` (lanes of `mask`): one output row
+/// of one channel group, just stored and still in L1. Kept out of line: inlined, its constants
+/// crowd the registers of the pixel blocks (the GEMM tile spilled its accumulators that way).
 ///
 /// # Safety
 /// The `n` pixels are valid for reading and writing the lanes set in `mask`; the CPU supports
@@ -173,7 +173,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                         let rp = ip.add(ix0 as usize * c + ch);
                         let dst = op.add((ri * s.ow + ox) * c + ch);
                         let rs = s.w * c;
-                        let blk = BlockArgs { rp, iy0, ky0, ky1, rs, c, dst, mask, bv, lo, hi, clamp, silu };
+                        let blk = BlockArgs { rp, iy0, ky0, ky1, rs, c, dst, mask, bv, lo, hi, clamp };
                         // Eight pixels (eight FMA chains) hide the FMA latency on 3x3 stride 1;
                         // wider taps or strides fall back to PX (register and column budget).
                         if KH == 3 && KW == 3 && SW == 1 && ox + 2 * PX <= ox_hi {
@@ -218,12 +218,12 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                             acc = _mm512_fmadd_ps(x, wt, acc);
                         }
                     }
-                    let dst = op.add((ri * s.ow + ox) * c + ch);
-                    finish(dst, mask, acc, bv, lo, hi, clamp);
-                    if silu {
-                        silu_pixels(dst, c, 1, mask);
-                    }
+                    finish(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi, clamp);
                     ox += 1;
+                }
+                // One call per row and group (the call clobbers the weight registers).
+                if silu {
+                    silu_pixels(op.add(ri * s.ow * c + ch), c, s.ow, mask);
                 }
             }
         }
@@ -233,7 +233,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
 /// What [`block`] needs: the input pixel at `(0, ix0)` of the block's first column (`rp`, rows
 /// `rs` apart, the image row of kernel row `ky` is `iy0 + ky`), the valid kernel rows
 /// `ky0..ky1`, the pixel stride `c`, the output pixel `dst`, the lane mask and epilogue values
-/// (bias, clamp bounds and whether to clamp, SiLU).
+/// (bias, clamp bounds and whether to clamp).
 #[cfg(target_arch = "x86_64")]
 struct BlockArgs {
     rp: *const f32,
@@ -248,7 +248,6 @@ struct BlockArgs {
     lo: __m512,
     hi: __m512,
     clamp: bool,
-    silu: bool,
 }
 
 /// `P` interior output pixels of one channel group (all taps inside the row): `P` independent
@@ -285,9 +284,6 @@ unsafe fn block<const KH: usize, const KW: usize, const SW: usize, const P: usiz
         }
         for (j, a) in acc.iter().enumerate() {
             finish(b.dst.add(j * b.c), b.mask, *a, b.bv, b.lo, b.hi, b.clamp);
-        }
-        if b.silu {
-            silu_pixels(b.dst, b.c, P, b.mask);
         }
     }
 }
