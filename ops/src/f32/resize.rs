@@ -11,7 +11,7 @@ fn taps(dst: usize, n_in: usize, n_out: usize) -> (usize, usize, f32, f32) {
     (i0, i1, 1.0 - l1, l1)
 }
 
-/// Resizes `n` NHWC images `h x w x c` in `x` to `oh x ow` into `out`.
+/// Resizes `n` NHWC images `h x w x c` in `x` to `oh x ow` into `out` (a copy at the same size).
 ///
 /// # Panics
 /// If a dimension is 0 or a slice is too short (planner bugs).
@@ -28,6 +28,12 @@ pub fn resize_bilinear(
 ) {
     assert!(h > 0 && w > 0 && oh > 0 && ow > 0, "resize_bilinear: empty map");
     assert!(x.len() >= n * h * w * c && out.len() >= n * oh * ow * c, "resize_bilinear: slice too short");
+    if (oh, ow) == (h, w) {
+        // Every output takes its own pixel with weight 1 (PyTorch copies too): MobileViT's
+        // `resize_even` / `resize_back` on maps that are already even.
+        out[..n * h * w * c].copy_from_slice(&x[..n * h * w * c]);
+        return;
+    }
     for b in 0..n {
         let img = &x[b * h * w * c..(b + 1) * h * w * c];
         let o = &mut out[b * oh * ow * c..(b + 1) * oh * ow * c];

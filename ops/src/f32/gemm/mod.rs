@@ -11,7 +11,7 @@
 //! (five-loop nest in the style of matrixmultiply / BLIS, without packing `A`):
 //!
 //! ```text
-//! for jc in 0..n step NC            // B block of KC x NC stays in L2
+//! for jc in 0..n step NC            // B block of KC x NC stays in L1
 //!   for pc in 0..k step KC          // K blocking; partial sums go through C
 //!     for ic in 0..m step MR        // MR rows of A (MR x KC, ~24 KiB) stay in L1
 //!       for jr in jc..jc+NC step NR // one register tile: MR x NR accumulators
@@ -384,6 +384,12 @@ fn row_tile(m: usize, tiles: usize, t: usize) -> (usize, usize) {
 /// At most this many rows of `A` use the panel-outer loop order (see [`drive`]).
 const SMALL_M: usize = 256;
 
+/// Values of the `KC x NC` block of `B` kept in L1 while the row tiles stream by (`m > SMALL_M`;
+/// each row tile's `A` rows come from L2 once per block). 8K (32 KiB) against the previous 128K
+/// (L2-sized), GMAC/s as the median of 15 runs: m=1024 k=96 n=288 79 -> 84, k=96 n=192
+/// 85 -> 88, k=192 n=96 86.5 -> 89; 4K and 16K were no better.
+const NC_VALUES: usize = 8 * 1024;
+
 /// The loop nest shared by the SIMD variants; see the module docs.
 ///
 /// When `m <= SMALL_M` (the 7x7 and 14x14 layers), the panel loop is outside the row-tile
@@ -473,8 +479,8 @@ unsafe fn drive(
         }
         return;
     }
-    // Keep a KC x NC block of B under ~512 KiB so it stays in L2 while all of M streams by.
-    let nc = ((128 * 1024 / k.clamp(1, g.kc)) / g.nr).max(1) * g.nr;
+    // Keep a KC x NC block of B in L1 while all of M streams by.
+    let nc = ((NC_VALUES / k.clamp(1, g.kc)) / g.nr).max(1) * g.nr;
     let mut jc = 0;
     while jc < n {
         let jc_end = (jc + nc).min(n);
