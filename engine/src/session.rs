@@ -431,6 +431,15 @@ fn nchw_to_nhwc(src: &[f32], s: Shape, dst: &mut [f32]) {
     for b in 0..s.n {
         let img = &src[b * s.c * hw..(b + 1) * s.c * hw];
         let out = &mut dst[b * s.c * hw..(b + 1) * s.c * hw];
+        if s.c == 3 {
+            // RGB: one pass writing whole pixels (bounds-check free, vectorised with shuffles).
+            let (r, rest) = img.split_at(hw);
+            let (g, bl) = rest.split_at(hw);
+            for (((o, &x), &y), &z) in out.chunks_exact_mut(3).zip(r).zip(g).zip(bl) {
+                o.copy_from_slice(&[x, y, z]);
+            }
+            continue;
+        }
         for ch in 0..s.c {
             let plane = &img[ch * hw..(ch + 1) * hw];
             for (p, &v) in plane.iter().enumerate() {
