@@ -309,6 +309,38 @@ fn gemm_nan_and_inf_propagate() {
 }
 
 #[test]
+fn gemm_accumulate_continues_the_chain_and_reads_overlapping_rows() {
+    use stairnet_ops::f32::gemm::gemm_accumulate;
+    // A 3x3 convolution's view of its input rows: lda = cin < k = 3 * cin. Splitting k into
+    // three calls (the epilogue on the last) must give the bits of one call.
+    let (m, cin, n) = (13, 7, 37);
+    let k = 3 * cin;
+    let mut rng = Rng::new(99);
+    let row = rng.values((m + 2) * cin);
+    let a: Vec<f32> = (0..m).flat_map(|i| row[i * cin..i * cin + k].to_vec()).collect();
+    let b = rng.values(k * n);
+    let bias = rng.values(n);
+    let epi = Epilogue { bias: Some(&bias), residual: None, act: Activation::Relu6, silu: false };
+    for v in VARIANTS.iter().filter(|v| v.is_supported()) {
+        let whole = PackedB::pack_variant(v, k, n, &b).unwrap();
+        let mut want = vec![0.0; m * n];
+        gemm(m, &a, k, &whole, &mut want, n, &epi);
+        let mut got = vec![f32::NAN; m * n];
+        for part in 0..3 {
+            let bp = PackedB::pack_variant(v, cin, n, &b[part * cin * n..(part + 1) * cin * n]).unwrap();
+            let ap = &row[part * cin..];
+            let e = if part == 2 { epi } else { Epilogue::none() };
+            if part == 0 {
+                gemm(m, ap, cin, &bp, &mut got, n, &e);
+            } else {
+                gemm_accumulate(m, ap, cin, &bp, &mut got, n, &e);
+            }
+        }
+        assert!(got.iter().zip(&want).all(|(x, y)| x.to_bits() == y.to_bits()), "{}", v.name);
+    }
+}
+
+#[test]
 fn gemm_variant_mismatch_is_typed() {
     use stairnet_ops::f32::gemm::gemm_variant;
     let b = PackedB::pack(Isa::Scalar, 2, 2, &[1.0; 4]);

@@ -28,6 +28,11 @@
 //!
 //! The GEMM alone on the same `m x k x n` takes 85-90% of these times (143-177 GFLOP/s).
 //!
+//! At horizontal stride 1 (every MobileViT 3x3 layer) no im2col matrix is built: the GEMM reads
+//! the padded input rows in place, one call per kernel row (see `rows_in_place`), with the same
+//! bits. Median of 15 runs of 5, same machine, 12x32 AVX-512 GEMM: 32, 128 -> 64 1052 -> 930 us;
+//! 32, 64 -> 64 529 -> 457 us; 16, 160 -> 80 420 -> 396 us; 8, 192 -> 96 147 -> 138 us.
+//!
 //! # Determinism
 //! The im2col row of an output pixel does not depend on the band it falls in, and the GEMM
 //! computes each row of `C` with the same operations whatever `m` or row tile covers it, so
@@ -125,6 +130,77 @@ fn fill_row(s: &ConvShape, input: &[f32], oy: usize, dst: &mut [f32]) {
     }
 }
 
+/// Stride-1 path: no im2col matrix. At horizontal stride 1 the window of output pixel `ox` in
+/// kernel row `ky` is `kw * cin` consecutive values of the (zero-padded) input row, starting
+/// `cin` values after the window of `ox - 1`: the rows of a matrix with `lda = cin`, read in
+/// place. Each output row is `kh` GEMM calls (one per kernel row, with that row's `kw * cin`
+/// rows of the weights), the later ones continuing each element's multiply-add chain from `C`
+/// ([`gemm::gemm_accumulate`], the epilogue on the last), so every element is the same chain
+/// over `(ky, kx, ci)` as with the im2col matrix, padding terms `0 * w` included: the same
+/// bits. Only the band's input rows are copied, once, with their padding columns (instead of
+/// `kh * kw` copies of every value).
+fn rows_in_place(
+    s: &ConvShape,
+    input: &[f32],
+    w: &PackedConv,
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+    rows: Range<usize>,
+) {
+    let cin = s.cin;
+    let wp = s.pad.left + s.w + s.pad.right;
+    let row_vals = wp * cin;
+    let out_row = s.ow * s.cout;
+    // Output rows per band: their input rows (band - 1) * sh + kh fill about BAND_VALUES.
+    let band = (BAND_VALUES / row_vals.max(1)).saturating_sub(s.kh).div_ceil(s.sh).clamp(1, rows.len());
+    let in_rows = (band - 1) * s.sh + s.kh;
+    with_scratch(in_rows * row_vals, |buf| {
+        let mut oy0 = rows.start;
+        while oy0 < rows.end {
+            let oy1 = (oy0 + band).min(rows.end);
+            let n_in = (oy1 - oy0 - 1) * s.sh + s.kh;
+            for (r, dst) in buf[..n_in * row_vals].chunks_exact_mut(row_vals).enumerate() {
+                let iy = (oy0 * s.sh + r) as isize - s.pad.top as isize;
+                if iy < 0 || iy as usize >= s.h {
+                    dst.fill(0.0);
+                    continue;
+                }
+                let src = &input[iy as usize * s.w * cin..(iy as usize + 1) * s.w * cin];
+                let (left, rest) = dst.split_at_mut(s.pad.left * cin);
+                let (mid, right) = rest.split_at_mut(s.w * cin);
+                left.fill(0.0);
+                mid.copy_from_slice(src);
+                right.fill(0.0);
+            }
+            for oy in oy0..oy1 {
+                let at = (oy - rows.start) * out_row;
+                let o = &mut out[at..at + out_row];
+                for (ky, bk) in w.gemm_rows.iter().enumerate() {
+                    let start = ((oy - oy0) * s.sh + ky) * row_vals;
+                    let a = &buf[start..start + (s.ow - 1) * cin + s.kw * cin];
+                    if ky + 1 < s.kh {
+                        let epi = Epilogue::none();
+                        if ky == 0 {
+                            gemm::gemm(s.ow, a, cin, bk, o, s.cout, &epi);
+                        } else {
+                            gemm::gemm_accumulate(s.ow, a, cin, bk, o, s.cout, &epi);
+                        }
+                    } else {
+                        let epi = Epilogue { bias: Some(&bias[..s.cout]), residual: None, act, silu: false };
+                        if ky == 0 {
+                            gemm::gemm(s.ow, a, cin, bk, o, s.cout, &epi);
+                        } else {
+                            gemm::gemm_accumulate(s.ow, a, cin, bk, o, s.cout, &epi);
+                        }
+                    }
+                }
+            }
+            oy0 = oy1;
+        }
+    });
+}
+
 /// Safe; `unsafe` only to fit [`super::ConvFn`]. The GEMM kernel is the one `w`'s matrix was
 /// packed for (of the variant's ISA).
 ///
@@ -143,6 +219,10 @@ unsafe fn run(
     let b = w.gemm.as_ref().expect("im2col variants always pack a GEMM matrix");
     let k = s.kh * s.kw * s.cin;
     if rows.is_empty() || s.ow == 0 || s.cout == 0 {
+        return;
+    }
+    if s.sw == 1 && w.gemm_rows.len() == s.kh {
+        rows_in_place(s, input, w, bias, act, out, rows);
         return;
     }
     let band = (BAND_VALUES / (s.ow * k).max(1)).clamp(1, rows.len());

@@ -178,6 +178,9 @@ pub struct PackedConv {
     variant: &'static ConvVariant,
     /// `data` as a `[kh * kw * cin_g, cout]` GEMM operand (im2col variants only).
     gemm: Option<PackedB>,
+    /// The same matrix cut into its `kh` kernel rows, `[kw * cin_g, cout]` each (im2col
+    /// variants only), for the stride-1 path that reads the input rows in place.
+    gemm_rows: Vec<PackedB>,
 }
 
 impl PackedConv {
@@ -220,7 +223,15 @@ impl PackedConv {
             }
         }
         let gemm = v.is_im2col().then(|| PackedB::pack(v.isa, per_out, cout, &data));
-        Some(PackedConv { cout, cin_g, kh, kw, isa: v.isa, data, variant: v, gemm })
+        let row = kw * cin_g * cout;
+        let gemm_rows = if v.is_im2col() {
+            (0..kh)
+                .map(|ky| PackedB::pack(v.isa, kw * cin_g, cout, &data[ky * row..(ky + 1) * row]))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        Some(PackedConv { cout, cin_g, kh, kw, isa: v.isa, data, variant: v, gemm, gemm_rows })
     }
 
     /// The variant whose layout this buffer holds.

@@ -30,10 +30,20 @@ pub(super) const VARIANT_6X16: GemmVariant = GemmVariant {
 
 /// # Safety
 /// See [`super::GemmFn`]; the CPU supports AVX2 and FMA.
-unsafe fn gemm_6x16(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: usize, epi: &Epilogue) {
+#[allow(clippy::too_many_arguments)] // the GemmFn signature
+unsafe fn gemm_6x16(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+    acc: bool,
+) {
     let g = Geom { mr: 6, nr: NR, half: true, kc: KC };
     // SAFETY: forwarded preconditions; `tile` is this file's AVX2 tile, supported per caller.
-    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi) }
+    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi, acc) }
 }
 
 /// Dispatches `rows x w` to the monomorphised tile.

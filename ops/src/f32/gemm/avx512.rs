@@ -73,6 +73,7 @@ fn len32(k: usize, n: usize) -> usize {
 
 /// # Safety
 /// See [`super::GemmFn`]; the CPU supports AVX-512F.
+#[allow(clippy::too_many_arguments)] // the GemmFn signature
 unsafe fn gemm_12x32(
     m: usize,
     a: &[f32],
@@ -81,18 +82,29 @@ unsafe fn gemm_12x32(
     c: &mut [f32],
     ldc: usize,
     epi: &Epilogue,
+    acc: bool,
 ) {
     let g = Geom { mr: 12, nr: NR, half: true, kc: KC };
     // SAFETY: forwarded preconditions; `tile` is this file's AVX-512 tile, supported per caller.
-    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi) }
+    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi, acc) }
 }
 
 /// # Safety
 /// See [`super::GemmFn`]; the CPU supports AVX-512F.
-unsafe fn gemm_8x32(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: usize, epi: &Epilogue) {
+#[allow(clippy::too_many_arguments)] // the GemmFn signature
+unsafe fn gemm_8x32(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+    acc: bool,
+) {
     let g = Geom { mr: 8, nr: NR, half: true, kc: KC };
     // SAFETY: forwarded preconditions; `tile` is this file's AVX-512 tile, supported per caller.
-    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi) }
+    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi, acc) }
 }
 
 /// Dispatches `rows x w` to the monomorphised tile.

@@ -57,13 +57,14 @@ pub struct GemmVariant {
     run: GemmFn,
 }
 
-/// Signature of a variant's entry point.
+/// Signature of a variant's entry point; the last argument is [`gemm_accumulate`]'s "start
+/// from the values in `C`".
 ///
 /// # Safety
 /// The caller guarantees what [`gemm`] checks: slices long enough for `m`, the strides and the
 /// shape of `b`; `b.data` at least `packed_len(b.k, b.n)` long in this variant's layout; and
 /// the CPU supports the variant's ISA.
-type GemmFn = unsafe fn(usize, &[f32], usize, &PackedB, &mut [f32], usize, &Epilogue);
+type GemmFn = unsafe fn(usize, &[f32], usize, &PackedB, &mut [f32], usize, &Epilogue, bool);
 
 impl GemmVariant {
     /// True when this CPU can run the variant.
@@ -209,12 +210,46 @@ impl Epilogue<'_> {
 /// for `i < m`, `j < b.n`, with the kernel `b` was packed for.
 ///
 /// Single-threaded; split rows across threads by passing disjoint row blocks of `a`, `c`
-/// and the residual (the result does not depend on the split).
+/// and the residual (the result does not depend on the split). Rows of `a` may overlap
+/// (`lda < k`: the 3x3 convolutions read their input rows as such a matrix).
 ///
 /// # Panics
 /// If a slice is too short for `m`, the strides and `b`'s shape (planner bugs), or if `b.data`
 /// was shortened after packing.
 pub fn gemm(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: usize, epi: &Epilogue) {
+    run_checked(m, a, lda, b, c, ldc, epi, false)
+}
+
+/// [`gemm`] continuing from the values in `c`: `c = act(c + A · B + bias + residual)` (then
+/// SiLU). The multiply-add chain of each element goes on from `c` exactly as if the products
+/// were appended to the previous call's `k` (no other rounding), so splitting a reduction into
+/// consecutive calls, the epilogue on the last, gives the bits of one call.
+///
+/// # Panics
+/// As [`gemm`].
+pub fn gemm_accumulate(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+) {
+    run_checked(m, a, lda, b, c, ldc, epi, true)
+}
+
+#[allow(clippy::too_many_arguments)] // gemm's arguments plus the accumulate flag
+fn run_checked(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+    acc: bool,
+) {
     check_args(m, a, lda, b, c, ldc, epi);
     let v = b.variant;
     // Cheap (a cached load): keeps the ISA guarantee local instead of trusting the constructor.
@@ -223,7 +258,7 @@ pub fn gemm(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: us
     // SAFETY: check_args proved that a, c, bias and residual cover m rows of the given strides
     // and b's k x n shape; the CPU supports v.isa (asserted above); b.data was packed by v.pack
     // (the only constructor sets `variant` together with `data`) and is long enough (asserted).
-    unsafe { (v.run)(m, a, lda, b, c, ldc, epi) }
+    unsafe { (v.run)(m, a, lda, b, c, ldc, epi, acc) }
 }
 
 /// Runs the product with an explicit variant on a buffer packed for it.
@@ -269,7 +304,7 @@ fn check_args(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &[f32], ldc: usiz
     if m == 0 || b.n == 0 {
         return;
     }
-    assert!(lda >= b.k && a.len() >= (m - 1) * lda + b.k, "gemm: a too short");
+    assert!(a.len() >= (m - 1) * lda + b.k, "gemm: a too short");
     assert!(ldc >= b.n && c.len() >= (m - 1) * ldc + b.n, "gemm: c too short");
     if let Some(bias) = epi.bias {
         assert!(bias.len() >= b.n, "gemm: bias too short");
@@ -334,7 +369,7 @@ struct TileArgs {
     ldc: usize,
     /// Valid columns of this panel (`<= w`).
     ncols: usize,
-    /// First K block: start from zero instead of loading C.
+    /// First K block of a fresh product: start from zero instead of loading C.
     first: bool,
     /// Last K block: apply the epilogue instead of storing raw partial sums.
     last: bool,
@@ -399,8 +434,9 @@ const NC_VALUES: usize = 8 * 1024;
 /// FMA speed and stalls on memory, which costs most at `m = 49` (5 row tiles).
 ///
 /// # Safety
-/// The preconditions of [`GemmFn`] for a variant with geometry `g` and tile `tile`.
-#[allow(clippy::too_many_arguments)] // `gemm`'s arguments plus geometry and tile
+/// The preconditions of [`GemmFn`] for a variant with geometry `g` and tile `tile`; `acc`
+/// starts the first K block from `C`.
+#[allow(clippy::too_many_arguments)] // `gemm`'s arguments plus geometry, tile and acc
 unsafe fn drive(
     g: &Geom,
     tile: TileFn,
@@ -411,6 +447,7 @@ unsafe fn drive(
     c: &mut [f32],
     ldc: usize,
     epi: &Epilogue,
+    acc: bool,
 ) {
     let (k, n) = (b.k, b.n);
     if m == 0 || n == 0 {
@@ -438,7 +475,7 @@ unsafe fn drive(
                 c: cp.add(i0 * ldc + j0),
                 ldc,
                 ncols: w.min(n - j0),
-                first: blk == 0,
+                first: blk == 0 && !acc,
                 last: blk + 1 == nblocks,
                 bias: epi.bias.map_or(std::ptr::null(), |s| s.as_ptr().add(j0)),
                 res: epi.residual.map_or(std::ptr::null(), |(r, _)| r.as_ptr().add(i0 * ldr + j0)),

@@ -13,7 +13,7 @@ pub(super) const VARIANT: GemmVariant = GemmVariant {
     lanes: 1,
     pack,
     packed_len: |k, n| k * n,
-    run: gemm,
+    run,
 };
 
 /// Scalar packing is the identity: row-major `k x n`.
@@ -23,10 +23,37 @@ pub fn pack(k: usize, n: usize, b: &[f32]) -> Vec<f32> {
 
 /// Reference `C = act(A · B + bias + residual)` (then SiLU); see [`super::gemm`].
 pub fn gemm(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: usize, epi: &Epilogue) {
+    run(m, a, lda, b, c, ldc, epi, false)
+}
+
+/// Reference of [`super::gemm_accumulate`]: the chain starts from `C`.
+pub fn gemm_accumulate(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+) {
+    run(m, a, lda, b, c, ldc, epi, true)
+}
+
+#[allow(clippy::too_many_arguments)] // the GemmFn signature
+fn run(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+    from_c: bool,
+) {
     let (k, n) = (b.k, b.n);
     for i in 0..m {
         for j in 0..n {
-            let mut acc = 0.0f32;
+            let mut acc = if from_c { c[i * ldc + j] } else { 0.0f32 };
             for kk in 0..k {
                 acc += a[i * lda + kk] * b.data[b.offset() + kk * n + j];
             }

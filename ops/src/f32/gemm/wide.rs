@@ -29,10 +29,20 @@ pub(super) const VARIANT: GemmVariant = GemmVariant {
 
 /// # Safety
 /// See [`super::GemmFn`].
-unsafe fn gemm_6x8(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: usize, epi: &Epilogue) {
+#[allow(clippy::too_many_arguments)] // the GemmFn signature
+unsafe fn gemm_6x8(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue,
+    acc: bool,
+) {
     let g = Geom { mr: 6, nr: NR, half: false, kc: KC };
     // SAFETY: forwarded preconditions; `tile` needs no CPU feature beyond the build's.
-    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi) }
+    unsafe { drive(&g, tile, m, a, lda, b, c, ldc, epi, acc) }
 }
 
 /// # Safety
