@@ -10,7 +10,7 @@ mod quant_common;
 
 use common::{assert_detection_matches_cpu, Rng};
 use proptest::prelude::*;
-use quant_common::{assert_ran_expected, q8, requant, weight};
+use quant_common::{assert_ran_expected, bias_for, q8, requant, weight};
 use stairnet_ops::f32::conv::ConvShape;
 use stairnet_ops::pad::conv_out_len;
 use stairnet_ops::quant::conv::{qconv, scalar, PackedQConv, VARIANTS};
@@ -32,9 +32,7 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
     let mut rng = Rng::new(c.seed);
     let input: Vec<i8> = (0..s.h * s.w * s.cin).map(|_| q8(&mut rng, c.zp_in)).collect();
     let wt: Vec<i8> = (0..s.cout * s.cin * s.kh * s.kw).map(|_| weight(&mut rng)).collect();
-    let bias: Vec<i32> = (0..s.cout)
-        .map(|_| if c.req_kind == 2 { rng.next_u64() as i32 } else { rng.below(1 << 17) as i32 - (1 << 16) })
-        .collect();
+    let bias: Vec<i32> = (0..s.cout).map(|_| bias_for(&mut rng, c.req_kind)).collect();
     let rq = requant(&mut rng, s.cout, c.req_kind, c.rounding);
     let rows = c.rows.0..c.rows.1;
     let len = rows.len() * s.ow * s.cout;
@@ -110,7 +108,7 @@ fn case() -> impl Strategy<Value = Case> {
                 Just(s),
                 (0..oh).prop_flat_map(move |r0| (Just(r0), r0 + 1..=oh)),
                 -128i32..128,
-                prop_oneof![2 => Just(0u8), 3 => Just(1u8), 1 => Just(2u8)],
+                prop_oneof![2 => Just(0u8), 3 => Just(1u8), 1 => Just(2u8), 1 => Just(3u8)],
                 rounding(),
                 any::<u64>(),
             )
@@ -166,7 +164,7 @@ fn qconv_stem_like_shapes() {
     .enumerate()
     {
         for rounding in [Rounding::Double, Rounding::Single] {
-            for req_kind in 0..3 {
+            for req_kind in 0..4 {
                 let c = Case {
                     s,
                     rows: (0, s.oh),

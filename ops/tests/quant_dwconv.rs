@@ -6,7 +6,7 @@
 mod common;
 
 use common::{assert_detection_matches_cpu, Rng};
-use quant_common::{assert_ran_expected, q8, requant, weight};
+use quant_common::{assert_ran_expected, bias_for, q8, requant, weight};
 
 #[path = "quant_common/mod.rs"]
 mod quant_common;
@@ -22,7 +22,8 @@ struct Case {
     s: DwShape,
     rows: (usize, usize),
     zp_in: i32,
-    /// 0: per tensor, 1: per channel, 2: extreme (bias-only accumulators, any shift).
+    /// 0: per tensor, 1: per channel, 2: extreme (bias-only accumulators, any shift), 3: per
+    /// channel above 1 with large accumulators.
     req_kind: u8,
     rounding: Rounding,
     seed: u64,
@@ -33,9 +34,7 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
     let mut rng = Rng::new(c.seed);
     let input: Vec<i8> = (0..s.h * s.w * s.c).map(|_| q8(&mut rng, c.zp_in)).collect();
     let wt: Vec<i8> = (0..s.c * s.kh * s.kw).map(|_| weight(&mut rng)).collect();
-    let bias: Vec<i32> = (0..s.c)
-        .map(|_| if c.req_kind == 2 { rng.next_u64() as i32 } else { rng.below(1 << 17) as i32 - (1 << 16) })
-        .collect();
+    let bias: Vec<i32> = (0..s.c).map(|_| bias_for(&mut rng, c.req_kind)).collect();
     let rq = requant(&mut rng, s.c, c.req_kind, c.rounding);
     compare(s, &input, c.zp_in, &wt, &bias, &rq, c.rows.0..c.rows.1, &mut rng)
         .map_err(|e| format!("{e} in {c:?}"))
@@ -156,7 +155,7 @@ fn case() -> impl Strategy<Value = Case> {
                 Just(s),
                 (0..oh).prop_flat_map(move |r0| (Just(r0), r0 + 1..=oh)),
                 -128i32..128,
-                prop_oneof![2 => Just(0u8), 3 => Just(1u8), 1 => Just(2u8)],
+                prop_oneof![2 => Just(0u8), 3 => Just(1u8), 1 => Just(2u8), 1 => Just(3u8)],
                 rounding(),
                 any::<u64>(),
             )
@@ -222,7 +221,7 @@ fn qdwconv_mobilenet_like_shapes() {
     {
         let s = shape(h, h, c, k, stride, pad);
         for rounding in [Rounding::Double, Rounding::Single] {
-            for req_kind in 0..3 {
+            for req_kind in 0..4 {
                 let c = Case {
                     s,
                     rows: (s.oh / 3, s.oh),

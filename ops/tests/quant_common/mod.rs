@@ -56,8 +56,9 @@ pub fn weight(rng: &mut Rng) -> i8 {
     }
 }
 
-/// Random requantisation for `c` channels: real multipliers from 2^-24 to 2^3 (or, for the
-/// extreme kind, any multiplier and shift with zp_out 0), random zp_out and activation range.
+/// Random requantisation for `c` channels (`kind` 0: per tensor, 1: per channel, 2: extreme,
+/// 3: per channel above 1): real multipliers from 2^-10.5 to 2^3 (kind 3: 2^-2 to 2^4; kind 2:
+/// any multiplier and shift with zp_out 0), random zp_out and activation range.
 pub fn requant(rng: &mut Rng, c: usize, kind: u8, rounding: Rounding) -> Requant {
     let n = if kind == 0 { 1 } else { c };
     if kind == 2 {
@@ -72,7 +73,13 @@ pub fn requant(rng: &mut Rng, c: usize, kind: u8, rounding: Rounding) -> Requant
         let shift = (0..n).map(|_| rng.below(62) as i32 - 31).collect();
         return Requant { multiplier, shift, zp_out: 0, act_min: -128, act_max: 127, rounding };
     }
-    let real: Vec<f64> = (0..n).map(|_| 2f64.powf(rng.unit() as f64 * 13.5 - 10.5)).collect();
+    // Kind 3: multipliers from 2^-2 to 2^4 (left shifts) for the large accumulators of
+    // `bias_for` kind 3.
+    let real: Vec<f64> = if kind == 3 {
+        (0..n).map(|_| 2f64.powf(rng.unit() as f64 * 3.0 + 1.0)).collect()
+    } else {
+        (0..n).map(|_| 2f64.powf(rng.unit() as f64 * 13.5 - 10.5)).collect()
+    };
     let zp_out = rng.below(256) as i32 - 128;
     let (lo, hi) = match rng.below(3) {
         0 => (-128, 127),
@@ -84,4 +91,22 @@ pub fn requant(rng: &mut Rng, c: usize, kind: u8, rounding: Rounding) -> Requant
         }
     };
     Requant::new(&real, zp_out, lo, hi, rounding)
+}
+
+/// A bias for requantisation kind `kind`: any int32 for the extreme kind 2, about ±2^25 to
+/// ±2^30 for kind 3 (accumulators around the fast requantisation's bounds once shifted
+/// left), else within ±2^16.
+pub fn bias_for(rng: &mut Rng, kind: u8) -> i32 {
+    match kind {
+        2 => rng.next_u64() as i32,
+        3 => {
+            let v = (1i32 << (25 + rng.below(5))) + rng.below(1 << 24) as i32;
+            if rng.below(2) == 0 {
+                v
+            } else {
+                -v
+            }
+        }
+        _ => rng.below(1 << 17) as i32 - (1 << 16),
+    }
 }

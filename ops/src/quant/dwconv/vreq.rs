@@ -352,6 +352,11 @@ mod x86 {
         sh: __m512i,
         hi_idx: __m512i,
         ifma: bool,
+        /// Left shifts (multipliers above 1, plain form only): `acc' << left` then the sign
+        /// bit flipped back, per lane (`lsh`, `lfix`), when `shl`.
+        lsh: __m512i,
+        lfix: __m512i,
+        shl: bool,
     }
 
     impl Fast512 {
@@ -372,6 +377,11 @@ mod x86 {
             r.rounding == Rounding::Double && r.act_min >= r.zp_out
         }
 
+        /// True for the IFMA form.
+        pub(crate) fn is_ifma(&self) -> bool {
+            self.ifma
+        }
+
         /// What the caller adds (wrapping) to its bias.
         pub(crate) fn offset(&self) -> i32 {
             if self.ifma {
@@ -384,12 +394,25 @@ mod x86 {
         /// The parameters of channels `ch .. ch + 16` (lanes of `mask`) in the plain or the IFMA
         /// form, or `None` when a lane's multiplier or shift is outside the fast range.
         ///
+        /// A positive shift (a multiplier above 1) is taken by the plain form when the lane's
+        /// accumulator bound `bound` (unsigned, `|acc| <= bound`) keeps `acc << shift` below
+        /// 2^30: the accumulator is shifted first (`mbqm` shifts `x` left before the high
+        /// multiply, and for single rounding `(x·M + 2^(30−s)) >> (31−s)` equals
+        /// `((x << s)·M + 2^30) >> 31`), then both roundings run with `e = 0`. The offset
+        /// `2^31` shifts out and is put back by flipping the sign bit.
+        ///
         /// # Safety
         /// The CPU supports AVX-512F/BW; when `r` is per channel, `r.multiplier` and `r.shift`
         /// hold every channel `ch + l` for the lanes `l` set in `mask`.
         #[target_feature(enable = "avx512f,avx512bw")]
         #[inline]
-        pub(crate) unsafe fn new(r: &Requant, ch: usize, mask: u16, ifma: bool) -> Option<Fast512> {
+        pub(crate) unsafe fn new(
+            r: &Requant,
+            ch: usize,
+            mask: u16,
+            ifma: bool,
+            bound: __m512i,
+        ) -> Option<Fast512> {
             let (m, s) = if r.multiplier.len() == 1 {
                 (_mm512_set1_epi32(r.multiplier[0]), _mm512_set1_epi32(r.shift[0]))
             } else {
@@ -403,13 +426,17 @@ mod x86 {
             };
             let zero = _mm512_setzero_si512();
             let m30 = _mm512_set1_epi32(1 << 30);
+            let left = _mm512_maskz_max_epi32(mask, s, zero);
+            let left_lanes = _mm512_mask_cmpgt_epi32_mask(mask, s, zero);
+            // Lanes shifting left: plain form, |acc| << left < 2^30 (left <= 30).
+            let too_big = _mm512_mask_cmpge_epu32_mask(left_lanes, bound, _mm512_srlv_epi32(m30, left));
             let bad = _mm512_mask_cmplt_epi32_mask(mask, m, m30)
-                | _mm512_mask_cmpgt_epi32_mask(mask, s, zero)
+                | if ifma { left_lanes } else { too_big }
                 | _mm512_mask_cmplt_epi32_mask(mask, s, _mm512_set1_epi32(-22));
             if bad != 0 {
                 return None;
             }
-            let e = _mm512_sub_epi32(zero, s);
+            let e = _mm512_max_epi32(_mm512_sub_epi32(zero, s), zero);
             let one = _mm512_set1_epi32(1);
             let m2 = _mm512_slli_epi32(m, 1);
             let zp = _mm512_set1_epi32(r.zp_out);
@@ -455,6 +482,9 @@ mod x86 {
                 sh: e,
                 hi_idx,
                 ifma,
+                lsh: left,
+                lfix: _mm512_maskz_mov_epi32(left_lanes, _mm512_set1_epi32(i32::MIN)),
+                shl: left_lanes != 0,
             })
         }
 
@@ -467,6 +497,7 @@ mod x86 {
         #[target_feature(enable = "avx512f,avx512bw")]
         #[inline]
         pub(crate) unsafe fn apply<const DOUBLE: bool>(&self, x: __m512i) -> __m512i {
+            let x = if self.shl { _mm512_xor_si512(_mm512_sllv_epi32(x, self.lsh), self.lfix) } else { x };
             let q_e = _mm512_add_epi64(_mm512_mul_epu32(x, self.m2), self.k_e);
             let q_o = _mm512_add_epi64(_mm512_mul_epu32(_mm512_srli_epi64(x, 32), self.m2_odd), self.k_o);
             let mut h = _mm512_permutex2var_epi32(q_e, self.hi_idx, q_o);
@@ -505,7 +536,10 @@ mod x86 {
             let k_o = transpose4(f.each(|x| x.k_o));
             let cnt = transpose4(f.each(|x| x.cnt));
             let sh = transpose4(f.each(|x| x.sh));
+            let lsh = transpose4(f.each(|x| x.lsh));
+            let lfix = transpose4(f.each(|x| x.lfix));
             let (hi_idx, ifma) = (f[0].hi_idx, f[0].ifma);
+            let shl = f.iter().any(|x| x.shl);
             [0, 1, 2, 3].map(|j| Fast512 {
                 m2: m2[j],
                 m2_odd: m2_odd[j],
@@ -515,6 +549,9 @@ mod x86 {
                 sh: sh[j],
                 hi_idx,
                 ifma,
+                lsh: lsh[j],
+                lfix: lfix[j],
+                shl,
             })
         }
 
@@ -526,7 +563,19 @@ mod x86 {
         #[inline]
         pub(crate) unsafe fn zeroed() -> Fast512 {
             let z = _mm512_setzero_si512();
-            Fast512 { m2: z, m2_odd: z, k_e: z, k_o: z, cnt: z, sh: z, hi_idx: z, ifma: false }
+            Fast512 {
+                m2: z,
+                m2_odd: z,
+                k_e: z,
+                k_o: z,
+                cnt: z,
+                sh: z,
+                hi_idx: z,
+                ifma: false,
+                lsh: z,
+                lfix: z,
+                shl: false,
+            }
         }
     }
 

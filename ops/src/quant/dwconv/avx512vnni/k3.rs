@@ -136,11 +136,12 @@ pub(super) unsafe fn run(
         let below = |x: u32| _mm512_mask_cmpge_epu32_mask(mask, bound, _mm512_set1_epi32(x as i32)) == 0;
         let gw = w.data.as_ptr().add(ch * 12);
         let up = [0, 1, 2].map(|kx| _mm512_loadu_si512(gw.add(kx * 64) as *const _));
-        (bv, up, below(Fast512::BOUND52), below(Fast512::BOUND))
+        (bv, up, below(Fast512::BOUND52), below(Fast512::BOUND), bound)
     };
     // SAFETY (both): the requant vectors hold c channels when per channel (checked by the
     // caller); the mask limits lanes to ch..c.
-    let fast = |ch: usize, mask: u16, ifma: bool| unsafe { Fast512::new(rq, ch, mask, ifma) };
+    let fast =
+        |ch: usize, mask: u16, ifma: bool, bound: __m512i| unsafe { Fast512::new(rq, ch, mask, ifma, bound) };
     let with_off = |bv: __m512i, f: &Fast512| _mm512_add_epi32(bv, _mm512_set1_epi32(f.offset()));
     let mut ch = 0;
     while ch < c {
@@ -151,8 +152,17 @@ pub(super) unsafe fn run(
             if s.sh == 2 && ch + 64 <= c {
                 let g4 = [0, 1, 2, 3].map(|k| prep(ch + 16 * k, 0xffff));
                 // One form for the block: IFMA if every group allows it.
-                let ifma = g4.iter().all(|g| g.2);
-                let f4 = [0, 1, 2, 3].map(|k| if g4[k].3 { fast(ch + 16 * k, 0xffff, ifma) } else { None });
+                let mut ifma = g4.iter().all(|g| g.2);
+                let try4 = |ifma: bool| {
+                    [0, 1, 2, 3]
+                        .map(|k| if g4[k].3 { fast(ch + 16 * k, 0xffff, ifma, g4[k].4) } else { None })
+                };
+                let mut f4 = try4(ifma);
+                if ifma && f4.iter().any(Option::is_none) {
+                    // A multiplier above 1 needs the plain form.
+                    ifma = false;
+                    f4 = try4(false);
+                }
                 if let [Some(f0), Some(f1), Some(f2), Some(f3)] = f4 {
                     let f = [f0, f1, f2, f3];
                     let bv = transpose4([0, 1, 2, 3].map(|k| with_off(g4[k].0, &f[k])));
@@ -179,14 +189,17 @@ pub(super) unsafe fn run(
                 }
             }
             let mask: u16 = ((1u32 << (c - ch).min(L)) - 1) as u16;
-            let (bv, up, small52, small) = prep(ch, mask);
+            let (bv, up, small52, small, bound) = prep(ch, mask);
             let wt = [up, up.map(|v| _mm512_slli_epi32(v, 8))];
-            match if small { fast(ch, mask, small52) } else { None } {
+            // The IFMA form when the accumulators allow it, else the plain form (which also
+            // takes multipliers above 1).
+            let f = if small52 { fast(ch, mask, true, bound) } else { None };
+            match f.or_else(|| if small { fast(ch, mask, false, bound) } else { None }) {
                 Some(f) => {
                     let bv = with_off(bv, &f);
                     let slow = Req512::unused();
                     let g = Grp { c, mask, idx, flip, zq, bv, wt, lo, hi, perm, fast: f, slow };
-                    match (double, small52) {
+                    match (double, f.is_ifma()) {
                         (true, true) => group::<FAST_D52>(s, ip, &g, o, rows.clone()),
                         (true, false) => group::<FAST_D>(s, ip, &g, o, rows.clone()),
                         (false, true) => group::<FAST_S52>(s, ip, &g, o, rows.clone()),
