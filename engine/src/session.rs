@@ -522,7 +522,8 @@ pub(crate) fn gemm_row_align(m: usize, threads: usize, align: usize) -> usize {
 }
 
 /// Calls `f(rows, out_chunk)` over disjoint chunks of `rows` rows of `row_len` values,
-/// in parallel when a pool exists: about `per_thread` chunks per thread, each a multiple of
+/// in parallel when a pool exists: about `per_thread` chunks per thread (one when there are
+/// fewer than 8 per_thread rows per thread), each a multiple of
 /// `align` rows.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn for_rows<T: Send, F>(
@@ -540,6 +541,8 @@ pub(crate) fn for_rows<T: Send, F>(
     let out = &mut out[..rows * row_len];
     match pool {
         Some(pool) if rows > align => {
+            // Few rows: one chunk per thread (14 rows in 4 chunks of 4 would split 8 + 6).
+            let per_thread = if rows < 8 * threads * per_thread { 1 } else { per_thread };
             let tasks = threads * per_thread;
             let chunk = rows.div_ceil(tasks).div_ceil(align) * align;
             // Inside `pool.install` (see `execute`), so this runs on the pool's workers.
