@@ -523,8 +523,7 @@ pub(crate) fn gemm_row_align(m: usize, threads: usize, align: usize) -> usize {
 
 /// Calls `f(rows, out_chunk)` over disjoint chunks of `rows` rows of `row_len` values,
 /// in parallel when a pool exists: about `per_thread` chunks per thread (one when there are
-/// fewer than 8 per_thread rows per thread), each a multiple of
-/// `align` rows.
+/// fewer than `8 · per_thread` rows per thread), each a multiple of `align` rows.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn for_rows<T: Send, F>(
     pool: Option<&rayon::ThreadPool>,
