@@ -484,8 +484,9 @@ impl Plan {
 
     /// Fuses expand → depthwise → project chains whose intermediate values have no other
     /// reader, for a session running `threads` threads. With several threads a block is
-    /// fused only when its map has at least 16 output rows per thread (each segment
-    /// recomputes the expanded rows it shares with its neighbour).
+    /// fused only when its map has at least 7 output rows per thread (each segment
+    /// recomputes the expanded rows it shares with its neighbour; MobileNetV2's 14x14 blocks
+    /// run 2-5% faster fused at 2 threads, its 7x7 ones do not).
     pub fn fused(mut self, graph: &Graph, threads: usize) -> Plan {
         let candidates = fusion_candidates(graph);
         let mut steps = Vec::with_capacity(self.steps.len());
@@ -504,7 +505,7 @@ impl Plan {
             };
             let rows = dw_shape.map_or(0, |d| d.oh * self.steps[i].in_shape.n);
             match dw_shape {
-                Some(d) if threads <= 1 || rows >= 16 * threads => {
+                Some(d) if threads <= 1 || rows >= 7 * threads => {
                     let segments = threads.max(1);
                     let band_in = FUSED_BAND_BYTES / (4 * d.w * d.c * d.sh).max(1);
                     let band = band_in.clamp(1, d.oh);
