@@ -27,8 +27,8 @@ pub struct ReportArgs {
     /// Held-out scenes per model (other seeds than calibration).
     #[arg(long, default_value_t = 100)]
     heldout: usize,
-    /// Timed runs per latency figure.
-    #[arg(long, default_value_t = 30)]
+    /// Timed runs per latency figure (after 20 untimed ones).
+    #[arg(long, default_value_t = 100)]
     runs: usize,
     /// Also write the Markdown table to this file.
     #[arg(long)]
@@ -142,7 +142,8 @@ fn argmax(v: &[f32]) -> usize {
 fn latency(model: &Arc<Model>, x: &Tensor, threads: usize, runs: usize) -> Result<f64, CliError> {
     let mut s = model.session(SessionOptions { threads, ..Default::default() })?;
     let mut out = vec![0.0f32; model.num_classes()];
-    for _ in 0..5 {
+    // Warm-up: first-touch page faults of the arena, caches and the thread pool.
+    for _ in 0..20 {
         s.run_into(x.shape(), x.data(), &mut out)?;
     }
     let mut t: Vec<f64> = (0..runs.max(1))
