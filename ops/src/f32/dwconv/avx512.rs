@@ -74,16 +74,16 @@ unsafe fn ld(mask: u16, p: *const f32) -> __m512 {
     unsafe { _mm512_maskz_loadu_ps(mask, p) }
 }
 
-/// `min(hi, max(lo, acc + bias))` (just `acc + bias` unless `clamp`: without an activation the
-/// clamp is the identity) stored to the lanes of `mask` at `p`.
+/// `min(hi, max(lo, acc))` (just `acc` unless `clamp`: without an activation the clamp is the
+/// identity) stored to the lanes of `mask` at `p`; `acc` already holds the bias.
 ///
 /// # Safety
 /// `p` is valid for writing the lanes set in `mask`; the CPU supports AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn finish(p: *mut f32, mask: u16, acc: __m512, bias: __m512, lo: __m512, hi: __m512, clamp: bool) {
-    let mut y = _mm512_add_ps(acc, bias);
+unsafe fn finish(p: *mut f32, mask: u16, acc: __m512, lo: __m512, hi: __m512, clamp: bool) {
+    let mut y = acc;
     if clamp {
         // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
         y = _mm512_min_ps(hi, _mm512_max_ps(lo, y));
@@ -117,7 +117,8 @@ unsafe fn silu_pixels(p: *mut f32, stride: usize, n: usize, mask: u16) {
 ///
 /// Interior columns are computed `PX` pixels at a time; kernel rows outside the image are
 /// skipped per row, kernel columns outside it per tap (border columns only). Every pixel is the
-/// same FMA chain over its in-bounds taps in `(ky, kx)` order, whichever path computes it.
+/// same FMA chain, from the bias over its in-bounds taps in `(ky, kx)` order, whichever path
+/// computes it.
 ///
 /// # Safety
 /// See [`super::DwFn`]; the CPU supports AVX-512F.
@@ -204,7 +205,14 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                             continue;
                         }
                     }
-                    let mut acc = _mm512_setzero_ps();
+                    let dst = op.add((ri * s.ow + ox) * c + ch);
+                    if fixed {
+                        let e = EdgeArgs { ip: ip.add(ch), iy0, ix0, ky0, ky1, w: s.w, c, mask };
+                        finish(dst, mask, edge::<KH, KW>(&e, bv, &wv), lo, hi, clamp);
+                        ox += 1;
+                        continue;
+                    }
+                    let mut acc = bv;
                     for ky in ky0..ky1 {
                         let iy = (iy0 + ky as isize) as usize;
                         for kx in 0..kw {
@@ -213,12 +221,10 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                                 continue;
                             }
                             let x = ld(mask, ip.add((iy * s.w + ix as usize) * c + ch));
-                            let t = ky * kw + kx;
-                            let wt = if fixed { wv[t] } else { _mm512_loadu_ps(gw.add(t * L)) };
-                            acc = _mm512_fmadd_ps(x, wt, acc);
+                            acc = _mm512_fmadd_ps(x, _mm512_loadu_ps(gw.add((ky * kw + kx) * L)), acc);
                         }
                     }
-                    finish(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi, clamp);
+                    finish(dst, mask, acc, lo, hi, clamp);
                     ox += 1;
                 }
                 // One call per row and group (the call clobbers the weight registers).
@@ -263,7 +269,7 @@ unsafe fn block<const KH: usize, const KW: usize, const SW: usize, const P: usiz
     b: &BlockArgs,
     wv: &[__m512; MAX_TAPS],
 ) {
-    let mut acc = [_mm512_setzero_ps(); P];
+    let mut acc = [b.bv; P];
     // SAFETY: forwarded to the caller (rows ky0..ky1 are inside the image, columns inside the
     // row, masked lanes inside the channel count).
     unsafe {
@@ -283,9 +289,59 @@ unsafe fn block<const KH: usize, const KW: usize, const SW: usize, const P: usiz
             }
         }
         for (j, a) in acc.iter().enumerate() {
-            finish(b.dst.add(j * b.c), b.mask, *a, b.bv, b.lo, b.hi, b.clamp);
+            finish(b.dst.add(j * b.c), b.mask, *a, b.lo, b.hi, b.clamp);
         }
     }
+}
+
+/// What [`edge`] needs: the group's first channel at pixel `(0, 0)` (`ip`), the image row and
+/// column of tap `(0, 0)` (`iy0`, `ix0`), the valid kernel rows `ky0..ky1`, the image width
+/// `w`, the pixel stride `c` and the lane mask.
+#[cfg(target_arch = "x86_64")]
+struct EdgeArgs {
+    ip: *const f32,
+    iy0: isize,
+    ix0: isize,
+    ky0: usize,
+    ky1: usize,
+    w: usize,
+    c: usize,
+    mask: u16,
+}
+
+/// One border output pixel of a compile-time `KH x KW` kernel: `bias` plus the in-bounds taps
+/// in `(ky, kx)` order (the chain [`block`] computes), with the weights in registers and the
+/// column checks unrolled.
+///
+/// # Safety
+/// Kernel rows `ky0..ky1` are inside the image; the taps read are checked against `w`; the CPU
+/// supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn edge<const KH: usize, const KW: usize>(
+    e: &EdgeArgs,
+    bias: __m512,
+    wv: &[__m512; MAX_TAPS],
+) -> __m512 {
+    let mut acc = bias;
+    for ky in 0..KH {
+        if ky < e.ky0 || ky >= e.ky1 {
+            continue;
+        }
+        let iy = (e.iy0 + ky as isize) as usize;
+        for kx in 0..KW {
+            let ix = e.ix0 + kx as isize;
+            if ix < 0 || ix >= e.w as isize {
+                continue;
+            }
+            // SAFETY: row iy and column ix are inside the image (checked above), lanes limited
+            // by the mask.
+            let x = unsafe { ld(e.mask, e.ip.add((iy * e.w + ix as usize) * e.c)) };
+            acc = _mm512_fmadd_ps(x, wv[ky * KW + kx], acc);
+        }
+    }
+    acc
 }
 
 #[cfg(not(target_arch = "x86_64"))]
