@@ -27,7 +27,11 @@ const MAX_TAPS: usize = 25;
 /// interior leftovers (which went through the bounds-checked path before), best-of-25 medians
 /// over 3 interleaved runs: 28x28x192 47 -> 57 GFLOP/s, 7x7x960 30 -> 36, 14x14x576 45 -> 49,
 /// 56x56x144 43 -> 46; 112x112x32 unchanged at 46 (memory-bound: 1.6 MB in, 1.6 MB out).
-/// 6-pixel blocks on 3x3 stride 2: 56x56x144 34 -> 37 GFLOP/s, 28x28x192 38 -> 40.
+/// 6-pixel blocks on 3x3 stride 2: 56x56x144 34 -> 37 GFLOP/s, 28x28x192 38 -> 40. Border
+/// pixels unrolled with the weights in registers, and 3x3 walking two channel groups per pass
+/// (4 pixels x 32 channels per block), 64-byte-aligned data, 2 rounds: 112x112x32 s1 190 ->
+/// 110 us, 28x28x192 s1 34 -> 27 us, 112x112x96 s2 470 -> 330 us, 28x28x192 s2 14 -> 9.5 us;
+/// 56x56x144 s1 is slower (155 -> 190 us, data beyond L2) but MobileNetV2 as a whole gains.
 pub(super) const VARIANT: DwVariant =
     DwVariant { name: "f32_dwconv_c16_avx512", isa: Isa::Avx512, lanes: L, run };
 
@@ -145,7 +149,17 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     let (ip, wp, bp, op) = (input.as_ptr(), w.data.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
     // Channel groups outside the rows: the `kh` input rows of one group (`kh * w` lines) stay in
     // L1 from one output row to the next, and the weights are loaded once per group.
-    for ch in (0..c).step_by(L) {
+    // 3x3 walks two full channel groups per pass (two adjacent lines per pixel), which halves
+    // the strided passes over the input rows.
+    let mut ch0 = 0;
+    if KH == 3 && KW == 3 {
+        while ch0 + 2 * L <= c {
+            // SAFETY: forwarded preconditions; channels ch0..ch0 + 32 are inside c.
+            unsafe { pair::<KH, KW, SW>(s, input, w, bias, ch0, lo, hi, clamp, silu, out, rows.clone()) };
+            ch0 += 2 * L;
+        }
+    }
+    for ch in (ch0..c).step_by(L) {
         let mask: u16 = ((1u32 << (c - ch).min(L)) - 1) as u16;
         // SAFETY: weights hold ceil(c / 16) * taps * 16 values (checked by the caller); bias
         // has c values and the mask limits lanes to ch..c.
@@ -342,6 +356,127 @@ unsafe fn edge<const KH: usize, const KW: usize>(
         }
     }
     acc
+}
+
+/// [`body`] for the two full channel groups `ch..ch + 32` of a compile-time 3x3 kernel: interior pixels four at a time for both groups ([`block_pair`]), leftovers and
+/// borders per group with [`block`] and [`edge`]; the same chains as [`body`].
+///
+/// # Safety
+/// See [`super::DwFn`]; `ch + 32 <= s.c`; `KH * KW <= MAX_TAPS`; the CPU supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)] // body's arguments plus the channel and epilogue values
+unsafe fn pair<const KH: usize, const KW: usize, const SW: usize>(
+    s: &DwShape,
+    input: &[f32],
+    w: &PackedDw,
+    bias: &[f32],
+    ch: usize,
+    lo: __m512,
+    hi: __m512,
+    clamp: bool,
+    silu: bool,
+    out: &mut [f32],
+    rows: Range<usize>,
+) {
+    let (c, taps, mask) = (s.c, KH * KW, u16::MAX);
+    let (ox_lo, ox_hi) = interior_x(s);
+    let (ip, wp, bp, op) = (input.as_ptr(), w.data.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
+    let mut wa = [_mm512_setzero_ps(); MAX_TAPS];
+    let mut wb = [_mm512_setzero_ps(); MAX_TAPS];
+    // SAFETY: groups ch / 16 and ch / 16 + 1 are whole and inside the packed weights and bias.
+    let (bva, bvb) = unsafe {
+        for t in 0..taps {
+            wa[t] = _mm512_loadu_ps(wp.add(ch * taps + t * L));
+            wb[t] = _mm512_loadu_ps(wp.add((ch + L) * taps + t * L));
+        }
+        (_mm512_loadu_ps(bp.add(ch)), _mm512_loadu_ps(bp.add(ch + L)))
+    };
+    for (ri, oy) in rows.enumerate() {
+        let iy0 = (oy * s.sh) as isize - s.pad.top as isize;
+        let ky0 = (-iy0).clamp(0, KH as isize) as usize;
+        let ky1 = (s.h as isize - iy0).clamp(ky0 as isize, KH as isize) as usize;
+        // SAFETY (whole row): as in `body`, for the 32 channels ch..ch + 32.
+        unsafe {
+            let mut ox = 0;
+            while ox < s.ow {
+                let ix0 = (ox * SW) as isize - s.pad.left as isize;
+                let dst = op.add((ri * s.ow + ox) * c + ch);
+                if ox >= ox_lo && ox < ox_hi {
+                    let rp = ip.add(ix0 as usize * c + ch);
+                    let rs = s.w * c;
+                    let a = BlockArgs { rp, iy0, ky0, ky1, rs, c, dst, mask, bv: bva, lo, hi, clamp };
+                    let b = BlockArgs { rp: rp.add(L), dst: dst.add(L), bv: bvb, ..a };
+                    if ox + PX <= ox_hi {
+                        block_pair::<KH, KW, SW, PX>(&a, &b, &wa, &wb);
+                        ox += PX;
+                    } else if ox + 2 <= ox_hi {
+                        block::<KH, KW, SW, 2>(&a, &wa);
+                        block::<KH, KW, SW, 2>(&b, &wb);
+                        ox += 2;
+                    } else {
+                        block::<KH, KW, SW, 1>(&a, &wa);
+                        block::<KH, KW, SW, 1>(&b, &wb);
+                        ox += 1;
+                    }
+                    continue;
+                }
+                let e = EdgeArgs { ip: ip.add(ch), iy0, ix0, ky0, ky1, w: s.w, c, mask };
+                finish(dst, mask, edge::<KH, KW>(&e, bva, &wa), lo, hi, clamp);
+                let e = EdgeArgs { ip: ip.add(ch + L), ..e };
+                finish(dst.add(L), mask, edge::<KH, KW>(&e, bvb, &wb), lo, hi, clamp);
+                ox += 1;
+            }
+            if silu {
+                silu_pixels(op.add(ri * s.ow * c + ch), c, s.ow, mask);
+                silu_pixels(op.add(ri * s.ow * c + ch + L), c, s.ow, mask);
+            }
+        }
+    }
+}
+
+/// [`block`] for two channel groups at once (`a` and `b`, the same pixels `L` channels apart):
+/// each column of both groups loaded once, the same chains as two [`block`] calls.
+///
+/// # Safety
+/// As [`block`], for both `a` and `b`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn block_pair<const KH: usize, const KW: usize, const SW: usize, const P: usize>(
+    a: &BlockArgs,
+    b: &BlockArgs,
+    wa: &[__m512; MAX_TAPS],
+    wb: &[__m512; MAX_TAPS],
+) {
+    let mut acc_a = [a.bv; P];
+    let mut acc_b = [b.bv; P];
+    // SAFETY: forwarded to the caller.
+    unsafe {
+        for ky in 0..KH {
+            if ky < a.ky0 || ky >= a.ky1 {
+                continue;
+            }
+            let off = ((a.iy0 + ky as isize) as usize) * a.rs;
+            let (ra, rb) = (a.rp.add(off), b.rp.add(off));
+            for q in 0..(P - 1) * SW + KW {
+                let xa = ld(a.mask, ra.add(q * a.c));
+                let xb = ld(b.mask, rb.add(q * b.c));
+                // Column q is tap kx = q - j * SW of pixel j: taps of each pixel in kx order.
+                for j in 0..P {
+                    if q >= j * SW && q - j * SW < KW {
+                        let t = ky * KW + q - j * SW;
+                        acc_a[j] = _mm512_fmadd_ps(xa, wa[t], acc_a[j]);
+                        acc_b[j] = _mm512_fmadd_ps(xb, wb[t], acc_b[j]);
+                    }
+                }
+            }
+        }
+        for j in 0..P {
+            finish(a.dst.add(j * a.c), a.mask, acc_a[j], a.lo, a.hi, a.clamp);
+            finish(b.dst.add(j * b.c), b.mask, acc_b[j], b.lo, b.hi, b.clamp);
+        }
+    }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
