@@ -118,11 +118,11 @@ impl Session {
                 // Integer programs run unfused, in an arena of their element type.
                 let plan = Plan::unfusable(&self.model.graph, n, h, w)?;
                 if q.format == crate::quant::QFormat::Int16x8 {
-                    if self.qarena16.len() < plan.arena_len {
-                        self.qarena16.resize(plan.arena_len, 0);
+                    if self.qarena16.len() < plan.arena_len + slack::<i16>() {
+                        self.qarena16.resize(plan.arena_len + slack::<i16>(), 0);
                     }
-                } else if self.qarena8.len() < plan.arena_len {
-                    self.qarena8.resize(plan.arena_len, 0);
+                } else if self.qarena8.len() < plan.arena_len + slack::<i8>() {
+                    self.qarena8.resize(plan.arena_len + slack::<i8>(), 0);
                 }
                 self.plan = Some(plan);
             } else {
@@ -130,8 +130,8 @@ impl Session {
                 if !self.opts.no_fusion {
                     plan = plan.fused(&self.model.graph, if self.pool.is_some() { self.threads } else { 1 });
                 }
-                if self.arena.len() < plan.arena_len {
-                    self.arena.resize(plan.arena_len, 0.0);
+                if self.arena.len() < plan.arena_len + slack::<f32>() {
+                    self.arena.resize(plan.arena_len + slack::<f32>(), 0.0);
                 }
                 self.plan = Some(plan);
             }
@@ -184,8 +184,8 @@ impl Session {
         }
         // Unfused, in its own arena: every node's output exists once.
         let plan = self.model.plan(n, h, w)?;
-        let mut arena_buf = vec![0.0f32; plan.arena_len];
-        let arena = &mut arena_buf[..];
+        let mut arena_buf = vec![0.0f32; plan.arena_len + slack::<f32>()];
+        let arena = &mut aligned(&mut arena_buf)[..plan.arena_len];
         nchw_to_nhwc(input.data(), plan.input_shape, &mut arena[plan.input.clone()]);
         let mut captured: Vec<Option<Tensor>> = vec![None; wanted.len()];
         let _ftz = stairnet_ops::fpenv::DenormalGuard::new();
@@ -224,7 +224,7 @@ impl Session {
             };
             let mut out = vec![0.0f32; plan.output_shape.numel()];
             let mut secs = Vec::with_capacity(plan.steps.len() + 1);
-            let (a8, a16) = (&mut self.qarena8[..], &mut self.qarena16[..]);
+            let (a8, a16) = (aligned(&mut self.qarena8), aligned(&mut self.qarena16));
             let (pool, threads) = (self.pool.as_ref(), self.threads);
             let mut run = || {
                 crate::quant::exec::execute(
@@ -256,7 +256,7 @@ impl Session {
         let Some(plan) = self.plan.take() else {
             return Err(Error::InvalidConfig { key: "plan".into(), reason: "no plan".into() });
         };
-        let arena = &mut self.arena[..plan.arena_len];
+        let arena = &mut aligned(&mut self.arena)[..plan.arena_len];
         nchw_to_nhwc(input.data(), plan.input_shape, &mut arena[plan.input.clone()]);
         let mut times = Vec::with_capacity(plan.steps.len());
         let model = &*self.model;
@@ -327,7 +327,7 @@ impl Session {
             });
         }
         if let Some(q) = &self.model.quant {
-            let (a8, a16) = (&mut self.qarena8[..], &mut self.qarena16[..]);
+            let (a8, a16) = (aligned(&mut self.qarena8), aligned(&mut self.qarena16));
             let (pool, threads) = (self.pool.as_ref(), self.threads);
             let mut run = || crate::quant::exec::execute(q, plan, a8, a16, input, out, pool, threads, None);
             match pool {
@@ -345,7 +345,7 @@ impl Session {
             }
             return Ok(());
         }
-        let arena = &mut self.arena[..plan.arena_len];
+        let arena = &mut aligned(&mut self.arena)[..plan.arena_len];
         nchw_to_nhwc(input, plan.input_shape, &mut arena[plan.input.clone()]);
         let model = &*self.model;
         let pool = self.pool.as_ref();
@@ -389,6 +389,22 @@ impl Model {
     pub fn graph_output_channels(&self) -> usize {
         self.num_classes()
     }
+}
+
+/// Elements of slack an arena of `T` keeps so that [`aligned`] still leaves the plan's length.
+fn slack<T>() -> usize {
+    ARENA_ALIGN / std::mem::size_of::<T>()
+}
+
+/// Alignment in bytes of the arenas' first element: every plan offset is a multiple of 16
+/// elements, so each f32 tensor starts on a cache line and 64-byte vector loads and stores do
+/// not straddle two (misaligned, they cost about 0.4 ms of MobileNetV2's 4.7 ms).
+const ARENA_ALIGN: usize = 64;
+
+/// `buf` from its first [`ARENA_ALIGN`]-aligned element on (empty if it has none).
+fn aligned<T>(buf: &mut [T]) -> &mut [T] {
+    let skip = buf.as_ptr().align_offset(ARENA_ALIGN).min(buf.len());
+    &mut buf[skip..]
 }
 
 /// Index of the first NaN or infinity in `x`. Blocks of 64 are tested branch-free (the
