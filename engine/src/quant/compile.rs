@@ -397,9 +397,10 @@ fn check_shifts(r: &mut Reader<'_>, tensor: &str, what: &str, shifts: impl IntoI
     true
 }
 
-/// Reduction length from which the AMX int8 tiles beat AVX-512 VNNI (measured 1.3-2.1x at
-/// k >= 144; no faster below 64).
-const AMX_MIN_K: usize = 144;
+/// Reduction length from which the AMX int8 tiles beat AVX-512 VNNI (kernel benches 1.3-2.1x
+/// at k >= 144; in MobileNetV2 also at k = 64 and 96, e.g. 196x64x384 25 -> 16 us and
+/// 196x96x576 49 -> 31 us; below 64 the layers are bound by the requantisation).
+const AMX_MIN_K: usize = 64;
 
 /// int8 GEMM weights: AMX tiles for long reductions where the CPU has them (and the cap
 /// allows AVX-512), the default variant otherwise.
