@@ -285,6 +285,7 @@ unsafe fn store8(
     add: Option<(&AddParams, *const i16)>,
     out: *mut i16,
 ) {
+    // SAFETY: requant8 only computes on registers; this kernel runs with AVX2 enabled.
     if let Some(y) = rqp.and_then(|p| unsafe { requant8(x0, x1, p) }) {
         let y = match add {
             // SAFETY: res is valid for nv values (caller).

@@ -263,6 +263,7 @@ unsafe fn store16(
     out: *mut i16,
 ) {
     let mask = mask16(nv);
+    // SAFETY: requant16 only computes on registers; this kernel runs with AVX-512 F/BW enabled.
     if let Some(y) = rqp.and_then(|p| unsafe { requant16(x0, x1, p) }) {
         let y = match add {
             // SAFETY: res is valid for nv values (caller); masked lanes are not read.
