@@ -11,3 +11,5 @@ pub mod pool;
 pub mod resize;
 pub mod silu;
 pub mod softmax;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod ymm;

@@ -28,30 +28,39 @@ const PX: usize = 4;
 pub(super) const VARIANT: ConvVariant =
     ConvVariant { name: "f32_conv_4px16c_avx2", isa: Isa::Avx2, block: BW, kind: Kind::Direct, run };
 
-/// Masked load of up to 16 values.
+/// Load of eight values (`FULL`) or the lanes of `mask`.
 ///
 /// # Safety
-/// `p` is valid for the lanes set in `mask`; the CPU supports AVX2 and FMA.
+/// `p` is valid for eight values when `FULL`, else the lanes set in `mask`; the CPU supports
+/// AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn ld(mask: __m256i, p: *const f32) -> __m256 {
+unsafe fn ld<const FULL: bool>(mask: __m256i, p: *const f32) -> __m256 {
     // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
-    unsafe { _mm256_maskload_ps(p, mask) }
+    unsafe { crate::f32::ymm::load::<FULL>(p, mask) }
 }
 
-/// `min(hi, max(lo, acc + bias))` stored to the lanes of `mask` at `p`.
+/// `min(hi, max(lo, acc + bias))` stored to eight lanes (`FULL`) or the lanes of `mask` at `p`.
 ///
 /// # Safety
-/// `p` is valid for writing the lanes set in `mask`; the CPU supports AVX2 and FMA.
+/// `p` is valid for writing eight values when `FULL`, else the lanes set in `mask`; the CPU
+/// supports AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn finish(p: *mut f32, mask: __m256i, acc: __m256, bias: __m256, lo: __m256, hi: __m256) {
+unsafe fn finish<const FULL: bool>(
+    p: *mut f32,
+    mask: __m256i,
+    acc: __m256,
+    bias: __m256,
+    lo: __m256,
+    hi: __m256,
+) {
     // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
     let y = _mm256_min_ps(hi, _mm256_max_ps(lo, _mm256_add_ps(acc, bias)));
     // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
-    unsafe { _mm256_maskstore_ps(p, mask, y) }
+    unsafe { crate::f32::ymm::store::<FULL>(p, mask, y) }
 }
 
 /// # Safety
@@ -59,6 +68,31 @@ unsafe fn finish(p: *mut f32, mask: __m256i, acc: __m256, bias: __m256, lo: __m2
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn run(
+    s: &ConvShape,
+    input: &[f32],
+    w: &PackedConv,
+    bias: &[f32],
+    act: Activation,
+    out: &mut [f32],
+    rows: Range<usize>,
+) {
+    // SAFETY: forwarded preconditions; FULL is true iff every output block is 16 channels.
+    unsafe {
+        if s.cout % BW == 0 {
+            body::<true>(s, input, w, bias, act, out, rows)
+        } else {
+            body::<false>(s, input, w, bias, act, out, rows)
+        }
+    }
+}
+
+/// [`run`] for `FULL`: `cout` a multiple of 16, every output block accessed without masks.
+///
+/// # Safety
+/// As [`run`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn body<const FULL: bool>(
     s: &ConvShape,
     input: &[f32],
     w: &PackedConv,
@@ -95,7 +129,7 @@ unsafe fn run(
                 let wb = wp.add(co / BW * per_blk);
                 let mut bv = [_mm256_setzero_ps(); NV];
                 for (v, b) in bv.iter_mut().enumerate() {
-                    *b = ld(mask[v], bp.add(co + v * L));
+                    *b = ld::<FULL>(mask[v], bp.add(co + v * L));
                 }
                 let mut ox = 0;
                 while ox < s.ow {
@@ -118,7 +152,7 @@ unsafe fn run(
                         for (j, a) in acc.iter().enumerate() {
                             let o = op.add((ri * s.ow + ox + j) * cout + co);
                             for v in 0..NV {
-                                finish(o.add(v * L), mask[v], a[v], bv[v], lo, hi);
+                                finish::<FULL>(o.add(v * L), mask[v], a[v], bv[v], lo, hi);
                             }
                         }
                         ox += PX;
@@ -144,7 +178,7 @@ unsafe fn run(
                     }
                     let o = op.add((ri * s.ow + ox) * cout + co);
                     for v in 0..NV {
-                        finish(o.add(v * L), mask[v], acc[v], bv[v], lo, hi);
+                        finish::<FULL>(o.add(v * L), mask[v], acc[v], bv[v], lo, hi);
                     }
                     ox += 1;
                 }

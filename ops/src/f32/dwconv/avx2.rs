@@ -37,14 +37,19 @@ unsafe fn run(
     rows: Range<usize>,
 ) {
     // SAFETY: forwarded preconditions; each arm's constants equal the shape's kh, kw, sw
-    // (0 means "read it from the shape at run time").
+    // (0 means "read it from the shape at run time"), FULL is true iff c is a multiple of 8.
     unsafe {
-        match (s.kh, s.kw, s.sw) {
-            (3, 3, 1) => body::<3, 3, 1>(s, input, w, bias, act, silu, out, rows),
-            (3, 3, 2) => body::<3, 3, 2>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 1) => body::<5, 5, 1>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 2) => body::<5, 5, 2>(s, input, w, bias, act, silu, out, rows),
-            _ => body::<0, 0, 0>(s, input, w, bias, act, silu, out, rows),
+        match (s.kh, s.kw, s.sw, s.c % L == 0) {
+            (3, 3, 1, true) => body::<3, 3, 1, true>(s, input, w, bias, act, silu, out, rows),
+            (3, 3, 2, true) => body::<3, 3, 2, true>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 1, true) => body::<5, 5, 1, true>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 2, true) => body::<5, 5, 2, true>(s, input, w, bias, act, silu, out, rows),
+            (3, 3, 1, false) => body::<3, 3, 1, false>(s, input, w, bias, act, silu, out, rows),
+            (3, 3, 2, false) => body::<3, 3, 2, false>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 1, false) => body::<5, 5, 1, false>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 2, false) => body::<5, 5, 2, false>(s, input, w, bias, act, silu, out, rows),
+            (_, _, _, true) => body::<0, 0, 0, true>(s, input, w, bias, act, silu, out, rows),
+            (_, _, _, false) => body::<0, 0, 0, false>(s, input, w, bias, act, silu, out, rows),
         }
     }
 }
@@ -54,30 +59,40 @@ const PX: usize = 2;
 /// Room for the `(PX - 1) * SW + KW` input columns one block reads per kernel row.
 const MAX_COLS: usize = 16;
 
-/// Masked load of the channel lanes of one pixel.
+/// Load of the channel lanes of one pixel: all eight when `FULL`, else the lanes of `mask`.
 ///
 /// # Safety
-/// `p` is valid for the lanes set in `mask`; the CPU supports AVX2 and FMA.
+/// `p` is valid for eight values when `FULL`, else for the lanes set in `mask`; the CPU
+/// supports AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn ld(mask: __m256i, p: *const f32) -> __m256 {
+unsafe fn ld<const FULL: bool>(mask: __m256i, p: *const f32) -> __m256 {
     // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
-    unsafe { _mm256_maskload_ps(p, mask) }
+    unsafe { crate::f32::ymm::load::<FULL>(p, mask) }
 }
 
-/// `min(hi, max(lo, acc + bias))` stored to the lanes of `mask` at `p`.
+/// `min(hi, max(lo, acc + bias))` stored at `p`: all eight lanes when `FULL`, else the lanes
+/// of `mask`.
 ///
 /// # Safety
-/// `p` is valid for writing the lanes set in `mask`; the CPU supports AVX2 and FMA.
+/// `p` is valid for writing eight values when `FULL`, else the lanes set in `mask`; the CPU
+/// supports AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn finish(p: *mut f32, mask: __m256i, acc: __m256, bias: __m256, lo: __m256, hi: __m256) {
+unsafe fn finish<const FULL: bool>(
+    p: *mut f32,
+    mask: __m256i,
+    acc: __m256,
+    bias: __m256,
+    lo: __m256,
+    hi: __m256,
+) {
     // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
     let y = _mm256_min_ps(hi, _mm256_max_ps(lo, _mm256_add_ps(acc, bias)));
     // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
-    unsafe { _mm256_maskstore_ps(p, mask, y) }
+    unsafe { crate::f32::ymm::store::<FULL>(p, mask, y) }
 }
 
 /// SiLU in place on `n` pixels `stride` values apart from `p` (lanes of `mask`): one output row
@@ -90,18 +105,20 @@ unsafe fn finish(p: *mut f32, mask: __m256i, acc: __m256, bias: __m256, lo: __m2
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline(never)]
-unsafe fn silu_pixels(p: *mut f32, stride: usize, n: usize, mask: __m256i) {
+unsafe fn silu_pixels<const FULL: bool>(p: *mut f32, stride: usize, n: usize, mask: __m256i) {
+    use crate::f32::ymm::{load, store};
     for j in 0..n {
         // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
         unsafe {
             let q = p.add(j * stride);
-            _mm256_maskstore_ps(q, mask, crate::f32::silu::silu256(_mm256_maskload_ps(q, mask)));
+            store::<FULL>(q, mask, crate::f32::silu::silu256(load::<FULL>(q, mask)));
         }
     }
 }
 
 /// The kernel body, monomorphised for `KH x KW` taps at horizontal stride `SW`
-/// (`0` = generic: taken from `s`, weights read from memory per tap).
+/// (`0` = generic: taken from `s`, weights read from memory per tap) and for `FULL`: `c` a
+/// multiple of 8, so every channel group is accessed with plain loads and stores.
 ///
 /// Interior columns are computed `PX` pixels at a time; kernel rows outside the image are
 /// skipped per row, kernel columns outside it per tap (border columns only). Every pixel is the
@@ -112,7 +129,7 @@ unsafe fn silu_pixels(p: *mut f32, stride: usize, n: usize, mask: __m256i) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)] // the DwFn signature
-unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
+unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const FULL: bool>(
     s: &DwShape,
     input: &[f32],
     w: &PackedDw,
@@ -152,7 +169,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                         *x = _mm256_loadu_ps(gw.add(t * L));
                     }
                 }
-                let bv = ld(mask, bp.add(ch));
+                let bv = ld::<FULL>(mask, bp.add(ch));
                 let mut ox = 0;
                 while ox < s.ow {
                     let ix0 = (ox * sw) as isize - s.pad.left as isize;
@@ -165,7 +182,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                             let rp = ip.add((((iy0 + ky as isize) as usize) * s.w + ix0 as usize) * c + ch);
                             let mut xs = [_mm256_setzero_ps(); MAX_COLS];
                             for (q, x) in xs.iter_mut().enumerate().take((PX - 1) * SW + KW) {
-                                *x = ld(mask, rp.add(q * c));
+                                *x = ld::<FULL>(mask, rp.add(q * c));
                             }
                             for kx in 0..KW {
                                 for (j, a) in acc.iter_mut().enumerate() {
@@ -174,7 +191,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                             }
                         }
                         for (j, a) in acc.iter().enumerate() {
-                            finish(op.add((ri * s.ow + ox + j) * c + ch), mask, *a, bv, lo, hi);
+                            finish::<FULL>(op.add((ri * s.ow + ox + j) * c + ch), mask, *a, bv, lo, hi);
                         }
                         ox += PX;
                         continue;
@@ -187,18 +204,18 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                             if ix < 0 || ix >= s.w as isize {
                                 continue;
                             }
-                            let x = ld(mask, ip.add((iy * s.w + ix as usize) * c + ch));
+                            let x = ld::<FULL>(mask, ip.add((iy * s.w + ix as usize) * c + ch));
                             let t = ky * kw + kx;
                             let wt = if fixed { wv[t] } else { _mm256_loadu_ps(gw.add(t * L)) };
                             acc = _mm256_fmadd_ps(x, wt, acc);
                         }
                     }
-                    finish(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi);
+                    finish::<FULL>(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi);
                     ox += 1;
                 }
                 // One call per row and group (the call clobbers the weight registers).
                 if silu {
-                    silu_pixels(op.add(ri * s.ow * c + ch), c, s.ow, mask);
+                    silu_pixels::<FULL>(op.add(ri * s.ow * c + ch), c, s.ow, mask);
                 }
             }
         }
@@ -207,7 +224,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
 
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)] // the DwFn signature
-unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
+unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const FULL: bool>(
     _: &DwShape,
     _: &[f32],
     _: &PackedDw,

@@ -1,5 +1,5 @@
 //! AVX2 + FMA GEMM: 16-column panels (two ymm), `6 x 16` register tile with A broadcast,
-//! `vmaskmov` loads/stores for column edges, 8-column half panel for narrow tails.
+//! plain loads/stores on full tiles and `vmaskmov` only on column edges (see `f32::ymm`), 8-column half panel for narrow tails.
 //!
 //! Why it wins: 12 accumulators + 2 B registers + 1 broadcast use 15 of the 16 ymm registers;
 //! 6 broadcasts and 2 loads feed 12 FMAs. Indicative on Intel(R) Xeon(R) Processor (model 167,
@@ -7,6 +7,8 @@
 //! (105 at m=196 k=576 n=96), ~3.5x `wide` and ~40x the scalar reference.
 
 use super::{drive, pack_panels, panels_len, Call, GemmVariant, Geom, Region, TileArgs};
+#[cfg(target_arch = "x86_64")]
+use crate::f32::ymm::{load, store};
 use crate::Isa;
 
 #[cfg(target_arch = "x86_64")]
@@ -82,6 +84,26 @@ fn lane_mask(ncols: usize, v: usize) -> __m256i {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
+    // Plain loads and stores on full tiles: `vmaskmovps` stores are microcoded on AMD Zen.
+    // Chosen once per tile as a constant (a run-time flag in the epilogue made LLVM keep the
+    // accumulators in memory inside the k loop).
+    // SAFETY: forwarded preconditions; FULL holds exactly when every column of the tile is valid.
+    unsafe {
+        if t.ncols >= NV * 8 {
+            tile_body::<MR, NV, true>(t)
+        } else {
+            tile_body::<MR, NV, false>(t)
+        }
+    }
+}
+
+/// [`tile_mxn`] with `FULL`: all `NV * 8` columns valid (no masked accesses).
+///
+/// # Safety
+/// As [`tile_mxn`], and `t.ncols >= NV * 8` when `FULL`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile_body<const MR: usize, const NV: usize, const FULL: bool>(t: &TileArgs) {
     let mut mask = [_mm256_setzero_si256(); NV];
     for (v, mk) in mask.iter_mut().enumerate() {
         *mk = lane_mask(t.ncols, v);
@@ -94,7 +116,7 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
         if !t.first {
             for (i, row) in acc.iter_mut().enumerate() {
                 for (v, x) in row.iter_mut().enumerate() {
-                    *x = _mm256_maskload_ps(t.c.add(i * t.ldc + v * 8), mask[v]);
+                    *x = load::<FULL>(t.c.add(i * t.ldc + v * 8), mask[v]);
                 }
             }
         }
@@ -117,7 +139,7 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
         if !t.last {
             for (i, row) in acc.iter().enumerate() {
                 for (v, x) in row.iter().enumerate() {
-                    _mm256_maskstore_ps(t.c.add(i * t.ldc + v * 8), mask[v], *x);
+                    store::<FULL>(t.c.add(i * t.ldc + v * 8), mask[v], *x);
                 }
             }
             return;
@@ -129,7 +151,7 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
         let mut bias = [_mm256_setzero_ps(); NV];
         if !t.bias.is_null() {
             for (v, x) in bias.iter_mut().enumerate() {
-                *x = _mm256_maskload_ps(t.bias.add(v * 8), mask[v]);
+                *x = load::<FULL>(t.bias.add(v * 8), mask[v]);
             }
         }
         for (i, row) in acc.iter().enumerate() {
@@ -139,17 +161,17 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
                     y = _mm256_add_ps(y, bias[v]);
                 }
                 if !t.res.is_null() {
-                    y = _mm256_add_ps(y, _mm256_maskload_ps(t.res.add(i * t.ldr + v * 8), mask[v]));
+                    y = _mm256_add_ps(y, load::<FULL>(t.res.add(i * t.ldr + v * 8), mask[v]));
                 }
                 // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
                 if clamp {
                     y = _mm256_min_ps(hi, _mm256_max_ps(lo, y));
                 }
-                _mm256_maskstore_ps(t.c.add(i * t.ldc + v * 8), mask[v], y);
+                store::<FULL>(t.c.add(i * t.ldc + v * 8), mask[v], y);
             }
         }
         if t.silu {
-            silu_tile::<NV>(t.c, t.ldc, MR, &mask);
+            silu_tile::<NV, FULL>(t.c, t.ldc, MR, &mask);
         }
     }
 }
@@ -163,13 +185,18 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline(never)]
-unsafe fn silu_tile<const NV: usize>(c: *mut f32, ldc: usize, rows: usize, mask: &[__m256i; NV]) {
+unsafe fn silu_tile<const NV: usize, const FULL: bool>(
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    mask: &[__m256i; NV],
+) {
     for i in 0..rows {
         for (v, &mk) in mask.iter().enumerate() {
             // SAFETY: forwarded to the caller; vmaskmov does not touch masked-off lanes.
             unsafe {
                 let p = c.add(i * ldc + v * 8);
-                _mm256_maskstore_ps(p, mk, crate::f32::silu::silu256(_mm256_maskload_ps(p, mk)));
+                store::<FULL>(p, mk, crate::f32::silu::silu256(load::<FULL>(p, mk)));
             }
         }
     }
