@@ -696,7 +696,9 @@ mod x86 {
         let (kt, vp) = sc.split_at(heads * hd * np);
         let vp = &vp[..heads * n * hp];
         let scale = 1.0 / (hd as f32).sqrt();
-        let chunks = hp / 8;
+        // Only the vectors that hold head lanes: hd = 24 (MobileViT-XS) takes three 8-lane
+        // chunks, not the four of the 16-padded scratch rows (whose last is all padding).
+        let chunks = hd.div_ceil(8);
         let mut blk = Block::new();
         let mut i0 = rows.start;
         while i0 < rows.end {
@@ -712,14 +714,12 @@ mod x86 {
                     unsafe {
                         for g in 0..QUERY_BLOCK / 4 {
                             let mut v0 = 0;
-                            while v0 + 3 <= nv {
-                                qk_tile8::<3>(&mut blk, kp, np, hd, v0, g);
-                                v0 += 3;
+                            while v0 + 2 <= nv {
+                                qk_tile8::<2>(&mut blk, kp, np, hd, v0, g);
+                                v0 += 2;
                             }
-                            match nv - v0 {
-                                2 => qk_tile8::<2>(&mut blk, kp, np, hd, v0, g),
-                                1 => qk_tile8::<1>(&mut blk, kp, np, hd, v0, g),
-                                _ => {}
+                            if nv > v0 {
+                                qk_tile8::<1>(&mut blk, kp, np, hd, v0, g);
                             }
                         }
                     }
@@ -802,14 +802,12 @@ mod x86 {
                     unsafe {
                         for g in 0..QUERY_BLOCK / 4 {
                             let mut c0 = 0;
-                            while c0 + 3 <= chunks {
-                                pv_tile8::<3>(&mut blk, vb, hp, valid, c0, g);
-                                c0 += 3;
+                            while c0 + 2 <= chunks {
+                                pv_tile8::<2>(&mut blk, vb, hp, valid, c0, g);
+                                c0 += 2;
                             }
-                            match chunks - c0 {
-                                2 => pv_tile8::<2>(&mut blk, vb, hp, valid, c0, g),
-                                1 => pv_tile8::<1>(&mut blk, vb, hp, valid, c0, g),
-                                _ => {}
+                            if chunks > c0 {
+                                pv_tile8::<1>(&mut blk, vb, hp, valid, c0, g);
                             }
                         }
                     }
