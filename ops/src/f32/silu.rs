@@ -63,34 +63,49 @@ fn silu_blocked(x: &mut [f32]) {
     }
 }
 
-/// AVX2 SiLU of 8 lanes: polynomial `exp`, exact division (the `Avx2` level's SiLU).
+/// AVX2 SiLU of 8 lanes (the `Avx2` level's SiLU): the `exp` of [`silu512`] in 8-lane AVX2
+/// forms, then one correctly rounded division.
+///
+/// - `exp(-x)` for `x` clamped to `[-88, 87]`: `n = round(-x log2 e)` by adding the magic
+///   number `1.5 * 2^23 + 127`, whose low mantissa bits then hold `n + 127`, so one shift by 23
+///   gives `2^n`; `r = x + n ln2` with one rounded `ln2`; the degree-5 minimax polynomial of
+///   [`silu512`] (about 1 ulp);
+/// - `max(x, -88) / (1 + exp(-x))` with `vdivps`: on AMD Zen 3 the divider runs beside the FMA
+///   pipes, which the `exp` keeps busy (`vrcpps` with two Newton-Raphson steps measured slower
+///   there, and less accurate).
+///
+/// Against the libm reference [`silu`] on 36.7 million values in `[-100, 100]`
+/// (`|y - silu(x)| <= k eps |silu(x)|`): `k = 2.93` for `x >= -20`, `k = 3.36` for `|silu(x)| >=
+/// 1e-30`. Special values as [`silu512`]: `x < -88` and `-inf` give `-88 / (1 + e^88)`, about
+/// `-5.3e-37` (the exact value lies in `(-5.3e-37, 0]`), `+inf` gives `+inf`, NaN stays NaN,
+/// `-0` stays `-0`. AMD EPYC (Zen 3), in place over 114,688 values in L2, min of 200: 33 us,
+/// against 57 us for the previous version (degree-6 polynomial, two-part `ln2`, a blend for
+/// `-inf`).
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-pub(crate) fn silu256(v: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+pub(crate) fn silu256(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
     use std::arch::x86_64::*;
-    let t = _mm256_min_ps(
-        _mm256_max_ps(_mm256_sub_ps(_mm256_setzero_ps(), v), _mm256_set1_ps(-87.0)),
-        _mm256_set1_ps(88.0),
-    );
-    let magic = _mm256_set1_ps(12_582_912.0);
-    let k = _mm256_fmadd_ps(t, _mm256_set1_ps(std::f32::consts::LOG2_E), magic);
-    let nf = _mm256_sub_ps(k, magic);
-    let ni = _mm256_sub_epi32(_mm256_castps_si256(k), _mm256_castps_si256(magic));
-    let r = _mm256_fnmadd_ps(nf, _mm256_set1_ps(0.693_145_75), t);
-    let r = _mm256_fnmadd_ps(nf, _mm256_set1_ps(1.428_606_8e-6), r);
-    let mut p = _mm256_set1_ps(1.0 / 720.0);
-    for coef in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(coef));
+    const C1: f32 = -0.999_999_7;
+    const C2: f32 = 0.499_991_5;
+    const C3: f32 = -0.166_676_52;
+    const C4: f32 = 0.041_897_822;
+    const C5: f32 = -0.008_289_291;
+    // max(lo, x) / min(hi, x) return x when x is NaN.
+    let xl = _mm256_max_ps(_mm256_set1_ps(-88.0), x);
+    let xc = _mm256_min_ps(_mm256_set1_ps(87.0), xl);
+    // 1.5 * 2^23 + 127: the sum's mantissa ends in n + 127 (|n| <= 127).
+    let magic = _mm256_set1_ps(12_583_039.0);
+    let k = _mm256_fmadd_ps(xc, _mm256_set1_ps(-std::f32::consts::LOG2_E), magic);
+    let n = _mm256_sub_ps(k, magic);
+    let two_n = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_castps_si256(k), 23));
+    let r = _mm256_fmadd_ps(n, _mm256_set1_ps(std::f32::consts::LN_2), xc);
+    let mut p = _mm256_fmadd_ps(_mm256_set1_ps(C5), r, _mm256_set1_ps(C4));
+    for c in [C3, C2, C1, 1.0] {
+        p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
     }
-    let e = _mm256_mul_ps(
-        p,
-        _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(ni, _mm256_set1_epi32(127)), 23)),
-    );
-    let y = _mm256_div_ps(v, _mm256_add_ps(_mm256_set1_ps(1.0), e));
-    // x = -inf: -inf / finite; SiLU(-inf) is -0.
-    let neg_inf = _mm256_cmp_ps::<_CMP_EQ_OQ>(v, _mm256_set1_ps(f32::NEG_INFINITY));
-    _mm256_blendv_ps(y, _mm256_set1_ps(-0.0), neg_inf)
+    let d = _mm256_fmadd_ps(p, two_n, _mm256_set1_ps(1.0));
+    _mm256_div_ps(xl, d)
 }
 
 /// AVX-512 SiLU of 16 lanes (the `Avx512` level's SiLU), 18 instructions and no division:
@@ -191,8 +206,9 @@ unsafe fn silu_avx512(x: &mut [f32]) {
 }
 
 /// [`silu_inplace`] with the SiLU of `isa` (capped at what the CPU supports); above `Scalar`
-/// the polynomial `exp` is used (within 4 ulp of the reference; at `Avx512`, `x < -88` and
-/// `-inf` give about `-5.3e-37` instead of values in `(-5.3e-37, 0]`, see `silu512`).
+/// the polynomial `exp` is used (within 4 ulp of the reference; at `Avx2` and `Avx512`,
+/// `x < -88` and `-inf` give about `-5.3e-37` instead of values in `(-5.3e-37, 0]`, see
+/// `silu512`).
 pub fn silu_inplace_isa(isa: Isa, x: &mut [f32]) {
     match isa.min(Isa::detect()) {
         Isa::Scalar => silu_inplace(x),
