@@ -16,5 +16,5 @@ pub mod weights;
 
 pub use error::{Error, TensorProblem};
 pub use model::{LayerRow, Model, ModelInfo};
-pub use session::{NonFinitePolicy, Session, SessionOptions};
+pub use session::{NonFinitePolicy, ProfileRow, Session, SessionOptions};
 pub use tensor::Tensor;

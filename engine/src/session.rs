@@ -21,6 +21,19 @@ pub enum NonFinitePolicy {
     Propagate,
 }
 
+/// One step of [`Session::profile`].
+#[derive(Clone, Debug)]
+pub struct ProfileRow {
+    /// Graph node name (the first layer's, for a fused block).
+    pub name: String,
+    /// Op kind (`pointwise`, `depthwise`, `fused_ir`, `attention`, ...).
+    pub kind: &'static str,
+    /// Wall time of the step.
+    pub secs: f64,
+    /// Multiply-accumulates of the step, attention products included.
+    pub macs: u64,
+}
+
 /// Options of a session.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct SessionOptions {
@@ -219,9 +232,9 @@ impl Session {
         Ok((Tensor::new(vec![n, classes], out)?, taps))
     }
 
-    /// Runs once and returns the wall time of every step (node name, kind, seconds), for
+    /// Runs once and returns the wall time and multiply-accumulates of every step, for
     /// profiling. Allocates.
-    pub fn profile(&mut self, input: &Tensor) -> Result<Vec<(String, &'static str, f64)>, Error> {
+    pub fn profile(&mut self, input: &Tensor) -> Result<Vec<ProfileRow>, Error> {
         let (n, h, w) = self.check_input(input.shape(), input.data().len())?;
         if let Some(q) = self.model.quant.clone() {
             self.prepare(n, h, w)?;
@@ -249,11 +262,20 @@ impl Session {
                 Some(p) => install_spinning(p, threads, run),
                 None => run(),
             }
-            let mut rows =
-                vec![("quantize_input".to_string(), "quantize", secs.first().copied().unwrap_or(0.0))];
+            let mut rows = vec![ProfileRow {
+                name: "quantize_input".to_string(),
+                kind: "quantize",
+                secs: secs.first().copied().unwrap_or(0.0),
+                macs: 0,
+            }];
             for (step, t) in plan.steps.iter().zip(secs.iter().skip(1)) {
                 let node = &self.model.graph.nodes[step.node];
-                rows.push((node.name.clone(), node.op.kind(), *t));
+                rows.push(ProfileRow {
+                    name: node.name.clone(),
+                    kind: node.op.kind(),
+                    secs: *t,
+                    macs: step.macs + step.attn_macs,
+                });
             }
             self.plan = Some(plan);
             return Ok(rows);
@@ -274,7 +296,13 @@ impl Session {
                 let node = &model.graph.nodes[step.node];
                 let kind =
                     if matches!(step.geom, StepGeom::FusedIr(_)) { "fused_ir" } else { node.op.kind() };
-                times.push((node.name.clone(), kind, t.elapsed().as_secs_f64()));
+                let secs = t.elapsed().as_secs_f64();
+                times.push(ProfileRow {
+                    name: node.name.clone(),
+                    kind,
+                    secs,
+                    macs: step.macs + step.attn_macs,
+                });
             }
         };
         let ftz = stairnet_ops::fpenv::DenormalGuard::new();

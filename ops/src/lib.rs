@@ -12,6 +12,7 @@ pub mod f32;
 pub mod fpenv;
 pub mod isa;
 pub mod pad;
+pub mod peak;
 pub mod quant;
 
 pub use act::Activation;

@@ -103,7 +103,11 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     let min = times[0];
     let p90 = times[(times.len() * 9 / 10).min(times.len() - 1)];
     if a.profile {
-        print_profile(&mut session, &x, a.runs.min(50))?;
+        // The FMA peak is the reference for float formats only (integer kernels use other
+        // instructions).
+        let float = matches!(precision, "f32" | "f16");
+        let peak = if float { stairnet::ops::peak::f32_fma_gmacs(model.isa) } else { None };
+        print_profile(&mut session, &x, a.runs.min(50), peak)?;
     }
     let rss = peak_rss();
     let gmacs = macs as f64 / (median * 1e-3) / 1e9;
@@ -148,26 +152,78 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-fn print_profile(session: &mut stairnet::engine::Session, x: &Tensor, runs: usize) -> Result<(), CliError> {
-    let mut all: Vec<Vec<(String, &'static str, f64)>> = Vec::new();
+/// Per-layer medians and, per op kind, time, share, MACs, GMAC/s and the share of the
+/// measured one-thread FMA peak (float formats at an FMA level; `threads` cores' worth).
+fn print_profile(
+    session: &mut stairnet::engine::Session,
+    x: &Tensor,
+    runs: usize,
+    peak: Option<f64>,
+) -> Result<(), CliError> {
+    let mut all: Vec<Vec<stairnet::engine::ProfileRow>> = Vec::new();
     for _ in 0..runs.max(1) {
         all.push(session.profile(x)?);
     }
     let steps = all[0].len();
-    let mut by_kind: std::collections::BTreeMap<&str, f64> = Default::default();
+    let mut by_kind: std::collections::BTreeMap<&str, (f64, u64)> = Default::default();
     let mut total = 0.0;
     eprintln!("{:<28} {:<16} {:>10}", "layer", "kind", "median ms");
     for i in 0..steps {
-        let mut t: Vec<f64> = all.iter().map(|r| r[i].2).collect();
+        let mut t: Vec<f64> = all.iter().map(|r| r[i].secs).collect();
         t.sort_by(|p, q| p.total_cmp(q));
         let med = t[t.len() / 2] * 1e3;
         total += med;
-        *by_kind.entry(all[0][i].1).or_default() += med;
-        eprintln!("{:<28} {:<16} {:>10.4}", all[0][i].0, all[0][i].1, med);
+        let e = by_kind.entry(all[0][i].kind).or_default();
+        e.0 += med;
+        e.1 += all[0][i].macs;
+        eprintln!("{:<28} {:<16} {:>10.4}", all[0][i].name, all[0][i].kind, med);
     }
-    for (k, v) in by_kind {
-        eprintln!("{k:<28} {:>10.3} ms ({:.1}%)", v, 100.0 * v / total);
+    let peak_all = peak.map(|p| p * session.threads() as f64);
+    match peak_all {
+        Some(p) => eprintln!(
+            "{:<20} {:>10} {:>7} {:>9} {:>8} {:>7}   (peak {p:.1} GMAC/s = {} thread(s) x measured FMA peak)",
+            "kind",
+            "ms",
+            "%",
+            "MMAC",
+            "GMAC/s",
+            "% peak",
+            session.threads()
+        ),
+        None => eprintln!("{:<20} {:>10} {:>7} {:>9} {:>8}", "kind", "ms", "%", "MMAC", "GMAC/s"),
     }
-    eprintln!("{:<28} {:>10.3} ms", "sum of layer medians", total);
+    let mut macs_total = 0u64;
+    for (k, (v, macs)) in by_kind {
+        macs_total += macs;
+        let rate = macs as f64 / (v * 1e-3) / 1e9;
+        let share = 100.0 * v / total;
+        match peak_all {
+            Some(p) if macs > 0 => eprintln!(
+                "{k:<20} {v:>10.3} {share:>6.1}% {:>9.2} {rate:>8.1} {:>6.1}%",
+                macs as f64 / 1e6,
+                100.0 * rate / p
+            ),
+            _ if macs > 0 => {
+                eprintln!("{k:<20} {v:>10.3} {share:>6.1}% {:>9.2} {rate:>8.1}", macs as f64 / 1e6)
+            }
+            _ => eprintln!("{k:<20} {v:>10.3} {share:>6.1}%"),
+        }
+    }
+    let rate = macs_total as f64 / (total * 1e-3) / 1e9;
+    match peak_all {
+        Some(p) => eprintln!(
+            "{:<20} {total:>10.3} {:>7} {:>9.2} {rate:>8.1} {:>6.1}%",
+            "sum of layer medians",
+            "",
+            macs_total as f64 / 1e6,
+            100.0 * rate / p
+        ),
+        None => eprintln!(
+            "{:<20} {total:>10.3} {:>7} {:>9.2} {rate:>8.1}",
+            "sum of layer medians",
+            "",
+            macs_total as f64 / 1e6
+        ),
+    }
     Ok(())
 }

@@ -78,7 +78,7 @@ unsafe fn run(
 ) {
     // SAFETY: forwarded preconditions; FULL is true iff every output block is 16 channels.
     unsafe {
-        if s.cout % BW == 0 {
+        if s.cout.is_multiple_of(BW) {
             body::<true>(s, input, w, bias, act, out, rows)
         } else {
             body::<false>(s, input, w, bias, act, out, rows)

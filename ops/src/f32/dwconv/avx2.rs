@@ -39,7 +39,7 @@ unsafe fn run(
     // SAFETY: forwarded preconditions; each arm's constants equal the shape's kh, kw, sw
     // (0 means "read it from the shape at run time"), FULL is true iff c is a multiple of 8.
     unsafe {
-        match (s.kh, s.kw, s.sw, s.c % L == 0) {
+        match (s.kh, s.kw, s.sw, s.c.is_multiple_of(L)) {
             (3, 3, 1, true) => body::<3, 3, 1, true>(s, input, w, bias, act, silu, out, rows),
             (3, 3, 2, true) => body::<3, 3, 2, true>(s, input, w, bias, act, silu, out, rows),
             (5, 5, 1, true) => body::<5, 5, 1, true>(s, input, w, bias, act, silu, out, rows),
