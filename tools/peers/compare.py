@@ -66,9 +66,27 @@ DEFAULT_WEIGHTS = {
 MAX_REL = 1e-4
 
 
+def cpu_class() -> str:
+    """The machine kind a BENCHMARKS.md section belongs to: "" on AVX-512 CPUs (the first
+    sections' machine, so their keys stay as they were), "avx2" on AVX2 CPUs without AVX-512,
+    "baseline" otherwise. Read from /proc/cpuinfo (the CPU, not an --isa cap)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "baseline"
+    line = next((l for l in text.splitlines() if l.startswith("flags")), "")
+    flags = set(line.split(":", 1)[-1].split())
+    if "avx512f" in flags:
+        return ""
+    return "avx2" if {"avx2", "fma"} <= flags else "baseline"
+
+
 def markers(arch: str, size: int, precision: str = "f32") -> tuple[str, str]:
-    """One BENCHMARKS.md section per (arch, input size, precision); f32 keys carry no suffix."""
+    """One BENCHMARKS.md section per (arch, input size, precision, CPU class); f32 keys carry
+    no precision suffix, AVX-512 machines no class suffix (see `cpu_class`)."""
     key = f"{arch}@{size}" + ("" if precision == "f32" else f"/{precision}")
+    cls = cpu_class()
+    key += f" [{cls}]" if cls else ""
     return (f"<!-- peers:begin {key} (written by tools/peers/compare.py; edit outside these markers) -->",
             f"<!-- peers:end {key} -->")
 ENGINE_LABEL = {"stairnet": "stairnet", "ort": "ONNX Runtime (CPU EP)", "litert": "LiteRT (XNNPACK)",
