@@ -700,7 +700,7 @@ fn qgemm_all_supported_variants_exercised() {
         let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
         let avx512 = Isa::detect() == Isa::Avx512;
         if avx2 {
-            want.push("i8_gemm_4x8c4_avx2");
+            want.push("i8_gemm_6x16c2_avx2");
         }
         if avx2 && std::is_x86_feature_detected!("avxvnni") {
             want.push("i8_gemm_6x16c4_avxvnni");

@@ -1,23 +1,34 @@
-//! AVX2 variants (8 int32 lanes): `i8_gemm_4x8c4_avx2` widens int8 to int16 and multiplies
-//! with `vpmaddwd` (exact: a pair sum is at most 2 · 128 · 128; `vpmaddubsw` would saturate
-//! int16), and `i8_gemm_6x16c4_avxvnni` uses ymm `vpdpbusd` on flipped weights like the
-//! AVX-512 VNNI variant. Both share the 8-lane epilogues below.
+//! AVX2 variants (8 int32 lanes): `i8_gemm_6x16c2_avx2` (AVX2 without VNNI) multiplies int16
+//! pairs with `vpmaddwd`, and `i8_gemm_6x16c4_avxvnni` uses ymm `vpdpbusd` on flipped weights
+//! like the AVX-512 VNNI variant. Both share the 8-lane requantisation below.
+//!
+//! # Why int16 pairs on plain AVX2
+//! Without VNNI every exact int8 product goes through a 16-bit multiply: `vpmaddwd` (int16
+//! pairs to int32, 16 MACs) or `vpmaddubsw` (u8 x s8 pairs to saturating int16, 32 MACs) whose
+//! int16 sums then need a second `vpmaddwd` against ones to widen. `vpmaddubsw` is exact only
+//! with the sign trick (`|a|` as u8 times `b` carrying `a`'s sign, pair sums <= 2 * 128 * 127)
+//! and that costs a `vpsignb` per row and vector, so both routes need two multiply-port
+//! instructions per 32 MACs (Zen 3 runs two per cycle) and the int16 route needs fewer other
+//! operations: one `vpaddd` per `vpmaddwd`, and the activation operand is a single
+//! `vpbroadcastd` load of an int16 pair, because the driver widens each row block of `A` to
+//! int16 once (`widen_i16`, about `1 / n` of the multiply work). The weights are packed as
+//! int16 pairs at load time (twice the bytes of int8). With the 6 x 16 register tile (12
+//! accumulators, two weight vectors, one broadcast) the k loop is 2 loads + 6 broadcasts +
+//! 12 `vpmaddwd` + 12 `vpaddd` per K pair; the requantisation runs on the accumulators in
+//! registers (no round trip through memory), monomorphised on full / partial panels, the
+//! rounding and the fused ADD so that nothing is decided per vector.
 
 use super::{row_tile, AccBuf, HybridEpilogue, Layout, Out, PanelArgs, QEpilogue, QGemmVariant, Simd};
 use crate::quant::{AddParams, Rounding};
 use crate::Isa;
 use std::arch::x86_64::*;
 
-/// `i8_gemm_4x8c4_avx2`: AVX2 without VNNI.
-///
-/// Per K quad and row: one 4-byte broadcast widened with `vpmovsxbw` (even int32 lanes see
-/// `a0, a1`, odd lanes `a2, a3`; the panel holds the matching weight pairs), then two
-/// `vpmaddwd` + `vpaddd` for 8 columns; lane pairs are added once at the end of K.
+/// `i8_gemm_6x16c2_avx2`: AVX2 without VNNI; 6x16 and 12x8 tiles over int16 pairs.
 pub(super) const VARIANT_AVX2: QGemmVariant = QGemmVariant {
-    name: "i8_gemm_4x8c4_avx2",
+    name: "i8_gemm_6x16c2_avx2",
     isa: Isa::Avx2,
-    mr: 4,
-    nr: 8,
+    mr: 6,
+    nr: 16,
     extra: super::always,
     imp: super::Impl::Simd(&SIMD_AVX2),
 };
@@ -37,11 +48,25 @@ fn has_avxvnni() -> bool {
     std::is_x86_feature_detected!("avxvnni")
 }
 
-const SIMD_AVX2: Simd =
-    Simd { layout: Layout::I16x8, lanes: 8, max_nv: 1, panel: panel_i16, rowsums: no_rowsums, pad: 0 };
+const SIMD_AVX2: Simd = Simd {
+    layout: Layout::I16Pair,
+    lanes: 8,
+    max_nv: 2,
+    panel: panel_pair,
+    rowsums: no_rowsums,
+    widen: Some(widen_i16),
+    pad: 0,
+};
 
-const SIMD_AVXVNNI: Simd =
-    Simd { layout: Layout::Vnni, lanes: 8, max_nv: 2, panel: panel_vnni, rowsums: rowsums_vnni, pad: 0 };
+const SIMD_AVXVNNI: Simd = Simd {
+    layout: Layout::Vnni,
+    lanes: 8,
+    max_nv: 2,
+    panel: panel_vnni,
+    rowsums: rowsums_vnni,
+    widen: None,
+    pad: 0,
+};
 
 /// A register tile of this file: `rows x (nv * 8)` int32 sums, raw (before any correction),
 /// written to `acc` (row stride `nv * 8`).
@@ -52,15 +77,6 @@ const SIMD_AVXVNNI: Simd =
 /// 32-byte aligned; `rows` and `nv` are within the tile's limits; the CPU supports the variant.
 type Tile =
     unsafe fn(rows: usize, nv: usize, a: *const i8, lda: usize, k: usize, b: *const u8, acc: *mut i32);
-
-/// See [`super::PanelFn`]: the AVX2 int16 variant (one vector per panel, 4-row tiles).
-///
-/// # Safety
-/// As [`super::PanelFn`]; the CPU supports AVX2.
-unsafe fn panel_i16(p: &PanelArgs, out: &Out) {
-    // SAFETY: forwarded preconditions; the CPU supports AVX2 (caller).
-    unsafe { panel_nv::<1>(p, out, 4, tile_i16) }
-}
 
 /// See [`super::PanelFn`]: the AVX-VNNI variant (12x8 and 6x16 tiles).
 ///
@@ -120,7 +136,7 @@ unsafe fn panel_nv<const NV: usize>(p: &PanelArgs, out: &Out, mr: usize, tile: T
     }
 }
 
-/// The I16x8 layout needs no row sums; never called.
+/// The I16Pair layout needs no row sums; never called.
 ///
 /// # Safety
 /// None needed (it only panics).
@@ -145,58 +161,6 @@ unsafe fn quad(p: *const i8, q: usize, k: usize) -> i32 {
                 v |= (*p.add(4 * q + t) as u8 as u32) << (8 * t);
             }
             v as i32
-        }
-    }
-}
-
-/// Dispatches the AVX2 int16 tile.
-///
-/// # Safety
-/// See [`Tile`]; `nv == 1`, `rows <= 4`; the CPU supports AVX2.
-unsafe fn tile_i16(rows: usize, nv: usize, a: *const i8, lda: usize, k: usize, b: *const u8, acc: *mut i32) {
-    // SAFETY: forwarded preconditions; each arm's R equals `rows`.
-    unsafe {
-        match (nv, rows) {
-            (1, 1) => tile_i16_r::<1>(a, lda, k, b, acc),
-            (1, 2) => tile_i16_r::<2>(a, lda, k, b, acc),
-            (1, 3) => tile_i16_r::<3>(a, lda, k, b, acc),
-            (1, 4) => tile_i16_r::<4>(a, lda, k, b, acc),
-            _ => unreachable!("avx2 tile {rows}x{nv}"),
-        }
-    }
-}
-
-/// One `R x 8` tile of the I16x8 layout over the whole K.
-///
-/// # Safety
-/// See [`Tile`] with `rows = R`, `nv = 1`.
-#[target_feature(enable = "avx2,fma")]
-unsafe fn tile_i16_r<const R: usize>(a: *const i8, lda: usize, k: usize, b: *const u8, out: *mut i32) {
-    let mut acc = [[_mm256_setzero_si256(); 2]; R];
-    // SAFETY (whole body): rows r < R hold k bytes at a + r * lda (never read past k); the panel
-    // holds k.div_ceil(4) quads of 64 bytes; `out` has R * 8 values.
-    unsafe {
-        let mut step = |q: usize, full: bool| {
-            let b0 = _mm256_loadu_si256(b.add(q * 64) as *const __m256i);
-            let b1 = _mm256_loadu_si256(b.add(q * 64 + 32) as *const __m256i);
-            for (i, row) in acc.iter_mut().enumerate() {
-                let p = a.add(i * lda);
-                let w = if full { (p.add(4 * q) as *const i32).read_unaligned() } else { quad(p, q, k) };
-                let x = _mm256_cvtepi8_epi16(_mm_set1_epi32(w));
-                row[0] = _mm256_add_epi32(row[0], _mm256_madd_epi16(x, b0));
-                row[1] = _mm256_add_epi32(row[1], _mm256_madd_epi16(x, b1));
-            }
-        };
-        for q in 0..k / 4 {
-            step(q, true);
-        }
-        if !k.is_multiple_of(4) {
-            step(k / 4, false);
-        }
-        for (i, row) in acc.iter().enumerate() {
-            // [c0 c1 c4 c5 | c2 c3 c6 c7] -> [c0 .. c7].
-            let h = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_hadd_epi32(row[0], row[1]));
-            _mm256_store_si256(out.add(i * 8) as *mut __m256i, h);
         }
     }
 }
@@ -231,7 +195,8 @@ unsafe fn tile_vnni_rn<const R: usize, const NV: usize>(
     out: *mut i32,
 ) {
     let mut acc = [[_mm256_setzero_si256(); NV]; R];
-    // SAFETY (whole body): as in tile_i16_r, with quads of NV * 32 bytes and R * NV * 8 outputs.
+    // SAFETY (whole body): rows r < R hold k bytes at a + r * lda (never read past k); the panel
+    // holds k.div_ceil(4) quads of NV * 32 bytes; `out` has R * NV * 8 values.
     unsafe {
         let mut ap = [a; 4];
         for (j, p) in ap.iter_mut().enumerate() {
@@ -697,6 +662,390 @@ impl<'a, const NV: usize> FCols<'a, NV> {
                     _mm256_maskstore_ps(c.wrapping_add(row * ldc + j), self.mask[v], y);
                 }
             }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// `i8_gemm_6x16c2_avx2`: int16 pairs, epilogue on the register tile.
+
+/// See [`super::WidenFn`]: 16 (then 8) bytes per `vpmovsxbw`, the tail and the zero padding
+/// to `4 * k.div_ceil(4)` element by element.
+///
+/// # Safety
+/// As [`super::WidenFn`]; the CPU supports AVX2.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn widen_i16(a: *const i8, lda: usize, k: usize, rows: usize, out: *mut i16) {
+    let kp = 4 * k.div_ceil(4);
+    // SAFETY: every read is inside row r's k bytes, every write inside its kp outputs.
+    unsafe {
+        for r in 0..rows {
+            let (src, dst) = (a.add(r * lda), out.add(r * kp));
+            let mut kk = 0;
+            while kk + 16 <= k {
+                let v = _mm_loadu_si128(src.add(kk) as *const __m128i);
+                _mm256_storeu_si256(dst.add(kk) as *mut __m256i, _mm256_cvtepi8_epi16(v));
+                kk += 16;
+            }
+            if kk + 8 <= k {
+                let v = _mm_loadl_epi64(src.add(kk) as *const __m128i);
+                _mm_storeu_si128(dst.add(kk) as *mut __m128i, _mm_cvtepi8_epi16(v));
+                kk += 8;
+            }
+            for t in kk..k {
+                *dst.add(t) = *src.add(t) as i16;
+            }
+            for t in k..kp {
+                *dst.add(t) = 0;
+            }
+        }
+    }
+}
+
+/// Where the rows of a register tile go once its K loop is done.
+trait RowSink<const NV: usize> {
+    /// Finishes block row `br` (row `r` of the tile) from its `NV` accumulators.
+    ///
+    /// # Safety
+    /// `br` is a row of the sink's block and `r` a row of the current tile; the CPU supports
+    /// AVX2.
+    unsafe fn row(&self, br: usize, r: usize, acc: &[__m256i; NV]);
+
+    /// Called after each tile of `rows` rows starting at block row `i0`.
+    ///
+    /// # Safety
+    /// As [`RowSink::row`] for every row of the tile.
+    unsafe fn tile_done(&self, _i0: usize, _rows: usize) {}
+}
+
+impl Mq {
+    /// `mbqm(x, M, shift)` per lane with the rounding fixed at compile time. The double
+    /// rounding's saturation (`x == M == i32::MIN`, the only product whose high half wraps to
+    /// `i32::MIN`) is detected on the result: XOR with all-ones turns that `i32::MIN` into
+    /// `i32::MAX`, and no other input gives `i32::MIN` there.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn apply_k<const SINGLE: bool>(&self, x: __m256i) -> __m256i {
+        if SINGLE {
+            let pe = _mm256_add_epi64(_mm256_mul_epi32(x, self.m), self.rnd_e);
+            let re = clamp_i32(sra64(pe, self.tot_e));
+            let po = _mm256_add_epi64(_mm256_mul_epi32(_mm256_srli_epi64::<32>(x), self.m_odd), self.rnd_o);
+            let ro = clamp_i32(sra64(po, self.tot_o));
+            _mm256_blend_epi32::<0b1010_1010>(re, _mm256_slli_epi64::<32>(ro))
+        } else {
+            let x = _mm256_sllv_epi32(x, self.lsh);
+            let nudge = _mm256_set1_epi64x(1 << 30);
+            let pe = _mm256_add_epi64(_mm256_mul_epi32(x, self.m), nudge);
+            let po = _mm256_add_epi64(_mm256_mul_epi32(_mm256_srli_epi64::<32>(x), self.m_odd), nudge);
+            let t =
+                _mm256_blend_epi32::<0b1010_1010>(_mm256_srli_epi64::<31>(pe), _mm256_slli_epi64::<1>(po));
+            let t = _mm256_xor_si256(t, _mm256_cmpeq_epi32(t, _mm256_set1_epi32(i32::MIN)));
+            let rem = _mm256_and_si256(t, self.rmask);
+            let thr = _mm256_sub_epi32(self.rhalf, _mm256_srai_epi32::<31>(t));
+            let r = _mm256_srav_epi32(t, self.rsh);
+            _mm256_sub_epi32(r, _mm256_cmpgt_epi32(rem, thr))
+        }
+    }
+}
+
+impl AddK {
+    /// [`AddK::apply`] with the ADD's rounding fixed at compile time.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn apply_k<const SINGLE: bool>(&self, qa: __m256i, qb: __m256i) -> __m256i {
+        let a = self.qa.apply_k::<SINGLE>(_mm256_sll_epi32(_mm256_sub_epi32(qa, self.zp_a), self.ls));
+        let b = self.qb.apply_k::<SINGLE>(_mm256_sll_epi32(_mm256_sub_epi32(qb, self.zp_b), self.ls));
+        let s = self.qo.apply_k::<SINGLE>(_mm256_add_epi32(a, b));
+        _mm256_min_epi32(_mm256_max_epi32(_mm256_add_epi32(s, self.zp_out), self.lo), self.hi)
+    }
+}
+
+/// Packs the int32 lanes of `NV <= 2` vectors (row order) into `8 * NV` int8 values (signed
+/// saturation, so clamping before or after packing gives the same bytes) in the low bytes.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn pack_i8<const NV: usize>(y: &[__m256i; NV]) -> __m128i {
+    let hi = if NV == 2 { y[1] } else { y[0] };
+    // int16 [y0 0..4, hi 0..4 | y0 4..8, hi 4..8], then bytes with dwords d0, d1 | d4, d5.
+    let w = _mm256_packs_epi32(y[0], hi);
+    let b = _mm256_packs_epi16(w, w);
+    _mm256_castsi256_si128(_mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 1, 5, 0, 4, 1, 5)))
+}
+
+/// The int8 epilogue of one row block and panel: `ADD` is 0 (no fused add), 1 (add with
+/// double rounding) or 2 (single); `FULL` when the panel has all `8 * NV` columns.
+struct Q8Rows<const NV: usize, const FULL: bool, const SINGLE: bool, const ADD: u8> {
+    /// Output at block row 0, panel column 0; row stride `ldc`.
+    c: *mut i8,
+    ldc: usize,
+    /// Residual at block row 0, panel column 0; row stride `ld`.
+    res: *const i8,
+    ld: usize,
+    ncols: usize,
+    colterm: [__m256i; NV],
+    mq: [Mq; NV],
+    zp: __m256i,
+    lo: __m256i,
+    hi: __m256i,
+    lo8: __m128i,
+    hi8: __m128i,
+    add: Option<AddK>,
+}
+
+impl<const NV: usize, const FULL: bool, const SINGLE: bool, const ADD: u8> Q8Rows<NV, FULL, SINGLE, ADD> {
+    /// # Safety
+    /// `p`, `c`, `ldc` and `ep` as for [`super::PanelFn`] with [`Out::Q8`].
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn new(p: &PanelArgs, c: *mut i8, ldc: usize, ep: &QEpilogue) -> Self {
+        // SAFETY: QCols::new reads only the panel's valid columns (caller's preconditions).
+        let cols = unsafe { QCols::<NV>::new(p, ep) };
+        let lo8 = _mm_set1_epi8(ep.requant.act_min as i8);
+        let hi8 = _mm_set1_epi8(ep.requant.act_max as i8);
+        let (res, ld) = match ep.add {
+            Some(a) => (a.residual.as_ptr().wrapping_add(p.i0 * a.ld + p.j0), a.ld),
+            None => (std::ptr::null(), 0),
+        };
+        Q8Rows {
+            c: c.wrapping_add(p.i0 * ldc + p.j0),
+            ldc,
+            res,
+            ld,
+            ncols: p.ncols,
+            colterm: cols.colterm,
+            mq: cols.mq,
+            zp: cols.zp,
+            lo: cols.lo,
+            hi: cols.hi,
+            lo8,
+            hi8,
+            add: cols.add.map(|(k, _, _)| k),
+        }
+    }
+}
+
+impl<const NV: usize, const FULL: bool, const SINGLE: bool, const ADD: u8> RowSink<NV>
+    for Q8Rows<NV, FULL, SINGLE, ADD>
+{
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row(&self, br: usize, _r: usize, acc: &[__m256i; NV]) {
+        let mut y = [_mm256_setzero_si256(); NV];
+        for v in 0..NV {
+            let x = _mm256_add_epi32(acc[v], self.colterm[v]);
+            y[v] = _mm256_add_epi32(self.mq[v].apply_k::<SINGLE>(x), self.zp);
+        }
+        // SAFETY: block row br is inside the output and the residual, and only the panel's
+        // ncols valid columns are read or written (all 8 * NV when FULL).
+        unsafe {
+            let mut bytes = pack_i8::<NV>(&y);
+            if ADD != 0 {
+                let k = self.add.as_ref().unwrap_unchecked();
+                let rp = self.res.add(br * self.ld);
+                for (v, yv) in y.iter_mut().enumerate() {
+                    let r = if FULL {
+                        _mm256_cvtepi8_epi32(_mm_loadl_epi64(rp.add(8 * v) as *const __m128i))
+                    } else {
+                        load_i8(rp.add(8 * v), self.ncols.saturating_sub(8 * v).min(8))
+                    };
+                    let yc = _mm256_min_epi32(_mm256_max_epi32(*yv, self.lo), self.hi);
+                    *yv = if ADD == 2 { k.apply_k::<true>(yc, r) } else { k.apply_k::<false>(yc, r) };
+                }
+                bytes = pack_i8::<NV>(&y);
+            } else {
+                bytes = _mm_min_epi8(_mm_max_epi8(bytes, self.lo8), self.hi8);
+            }
+            let dst = self.c.add(br * self.ldc);
+            if FULL {
+                if NV == 2 {
+                    _mm_storeu_si128(dst as *mut __m128i, bytes);
+                } else {
+                    _mm_storel_epi64(dst as *mut __m128i, bytes);
+                }
+            } else {
+                let mut tmp = [0i8; 16];
+                _mm_storeu_si128(tmp.as_mut_ptr() as *mut __m128i, bytes);
+                std::ptr::copy_nonoverlapping(tmp.as_ptr(), dst, self.ncols);
+            }
+        }
+    }
+}
+
+/// The float path: raw tiles into the driver's scratch, finished by [`FCols::finish`].
+struct RawRows<'a, const NV: usize> {
+    acc: *mut AccBuf,
+    cols: FCols<'a, NV>,
+    /// Global row of block row 0.
+    i0: usize,
+    c: *mut f32,
+    ldc: usize,
+}
+
+impl<const NV: usize> RowSink<NV> for RawRows<'_, NV> {
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row(&self, _br: usize, r: usize, acc: &[__m256i; NV]) {
+        // SAFETY: tiles have at most 12 x 8 or 6 x 16 accumulators, inside AccBuf.
+        unsafe {
+            let out = (*self.acc).0.as_mut_ptr();
+            for (v, x) in acc.iter().enumerate() {
+                _mm256_store_si256(out.add((r * NV + v) * 8) as *mut __m256i, *x);
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile_done(&self, i0: usize, rows: usize) {
+        // SAFETY: the tile's rows are inside the block (caller); AccBuf holds them.
+        unsafe { self.cols.finish(&*self.acc, rows, std::ptr::null(), self.i0 + i0, self.c, self.ldc) }
+    }
+}
+
+/// One `R x (NV * 8)` tile over all K pairs, then its rows into `sink`.
+///
+/// # Safety
+/// `a16` holds the widened block (rows `i0..i0 + R` exist, `kp` apart, `2 * pairs <= kp`);
+/// `b` the panel of `NV` vectors in the I16Pair layout with `pairs` pairs; `sink` as
+/// [`RowSink::row`]; the CPU supports AVX2.
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile_pair<const R: usize, const NV: usize, S: RowSink<NV>>(
+    a16: *const i16,
+    kp: usize,
+    pairs: usize,
+    b: *const u8,
+    i0: usize,
+    sink: &S,
+) {
+    let mut acc = [[_mm256_setzero_si256(); NV]; R];
+    // SAFETY: reads stay inside the rows' kp values and the panel's pairs * NV * 32 bytes.
+    unsafe {
+        let a = a16.add(i0 * kp);
+        for p in 0..pairs {
+            let bq = b.add(p * NV * 32);
+            let mut bv = [_mm256_setzero_si256(); NV];
+            for (v, x) in bv.iter_mut().enumerate() {
+                *x = _mm256_loadu_si256(bq.add(v * 32) as *const __m256i);
+            }
+            for (r, row) in acc.iter_mut().enumerate() {
+                let x = _mm256_set1_epi32((a.add(r * kp + 2 * p) as *const i32).read_unaligned());
+                for (v, s) in row.iter_mut().enumerate() {
+                    *s = _mm256_add_epi32(*s, _mm256_madd_epi16(x, bv[v]));
+                }
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            sink.row(i0 + r, r, row);
+        }
+        sink.tile_done(i0, R);
+    }
+}
+
+/// Runs every tile of a row block over a one-vector panel (tiles of up to 12 rows).
+///
+/// # Safety
+/// As [`tile_pair`] for the whole block (`p` a checked panel of the widening driver).
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tiles_nv1<S: RowSink<1>>(p: &PanelArgs, sink: &S) {
+    let (kp, pairs) = (4 * p.k.div_ceil(4), p.k.div_ceil(2));
+    let tiles = p.rows.div_ceil(12);
+    for t in 0..tiles {
+        let (i0, rows) = row_tile(p.rows, tiles, t);
+        macro_rules! arms {
+            ($($r:literal),*) => {
+                match rows {
+                    // SAFETY: the tile's rows are inside the block (row_tile), R == rows.
+                    $( $r => unsafe { tile_pair::<$r, 1, S>(p.a16, kp, pairs, p.b, i0, sink) }, )*
+                    _ => unreachable!("avx2 tile of {rows} rows"),
+                }
+            };
+        }
+        arms!(1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12)
+    }
+}
+
+/// Runs every tile of a row block over a two-vector panel (tiles of up to 6 rows).
+///
+/// # Safety
+/// As [`tiles_nv1`].
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tiles_nv2<S: RowSink<2>>(p: &PanelArgs, sink: &S) {
+    let (kp, pairs) = (4 * p.k.div_ceil(4), p.k.div_ceil(2));
+    let tiles = p.rows.div_ceil(6);
+    for t in 0..tiles {
+        let (i0, rows) = row_tile(p.rows, tiles, t);
+        macro_rules! arms {
+            ($($r:literal),*) => {
+                match rows {
+                    // SAFETY: the tile's rows are inside the block (row_tile), R == rows.
+                    $( $r => unsafe { tile_pair::<$r, 2, S>(p.a16, kp, pairs, p.b, i0, sink) }, )*
+                    _ => unreachable!("avx2 tile of {rows} rows"),
+                }
+            };
+        }
+        arms!(1, 2, 3, 4, 5, 6)
+    }
+}
+
+macro_rules! panel_pair_fn {
+    ($name:ident, $nv:literal, $tiles:ident) => {
+        /// One row block over a panel of this many vectors: the epilogue is chosen once
+        /// (full or partial panel, rounding, fused add) and monomorphised into the tiles.
+        ///
+        /// # Safety
+        /// As [`super::PanelFn`] for the AVX2 variant, with `p.nv` vectors.
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $name(p: &PanelArgs, out: &Out) {
+            // SAFETY: the caller's preconditions are those of every sink and tile below.
+            unsafe {
+                match *out {
+                    Out::Q8 { c, ldc, ep } => {
+                        let full = p.ncols == 8 * $nv;
+                        let single = ep.requant.rounding == Rounding::Single;
+                        let add = ep.add.map_or(0u8, |a| 1 + u8::from(a.params.rounding == Rounding::Single));
+                        macro_rules! go {
+                            ($f:literal, $s:literal, $a:literal) => {
+                                $tiles(p, &Q8Rows::<$nv, $f, $s, $a>::new(p, c, ldc, ep))
+                            };
+                        }
+                        match (full, single, add) {
+                            (true, false, 0) => go!(true, false, 0),
+                            (true, false, 1) => go!(true, false, 1),
+                            (true, false, _) => go!(true, false, 2),
+                            (true, true, 0) => go!(true, true, 0),
+                            (true, true, 1) => go!(true, true, 1),
+                            (true, true, _) => go!(true, true, 2),
+                            (false, false, 0) => go!(false, false, 0),
+                            (false, false, 1) => go!(false, false, 1),
+                            (false, false, _) => go!(false, false, 2),
+                            (false, true, 0) => go!(false, true, 0),
+                            (false, true, 1) => go!(false, true, 1),
+                            (false, true, _) => go!(false, true, 2),
+                        }
+                    }
+                    Out::F32 { c, ldc, ep } => {
+                        let sink = RawRows::<$nv> { acc: p.acc, cols: FCols::new(p, ep), i0: p.i0, c, ldc };
+                        $tiles(p, &sink)
+                    }
+                }
+            }
+        }
+    };
+}
+
+panel_pair_fn!(panel_pair_nv1, 1, tiles_nv1);
+panel_pair_fn!(panel_pair_nv2, 2, tiles_nv2);
+
+/// See [`super::PanelFn`]: the AVX2 int16-pair variant (12x8 and 6x16 tiles).
+///
+/// # Safety
+/// As [`super::PanelFn`]; the CPU supports AVX2; `p.a16` is the widened block.
+unsafe fn panel_pair(p: &PanelArgs, out: &Out) {
+    // SAFETY: forwarded preconditions.
+    unsafe {
+        match p.nv {
+            1 => panel_pair_nv1(p, out),
+            2 => panel_pair_nv2(p, out),
+            _ => unreachable!("avx2 panel of {} vectors", p.nv),
         }
     }
 }

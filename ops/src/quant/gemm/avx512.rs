@@ -35,7 +35,7 @@ fn has_vnni() -> bool {
     std::is_x86_feature_detected!("avx512vnni")
 }
 
-const SIMD: Simd = Simd { layout: Layout::Vnni, lanes: 16, max_nv: 4, panel, rowsums, pad: 0 };
+const SIMD: Simd = Simd { layout: Layout::Vnni, lanes: 16, max_nv: 4, panel, rowsums, widen: None, pad: 0 };
 
 /// Rows of the register tile for a panel of `nv` vectors (index `nv - 1`): 12-24 accumulators.
 const MR: [usize; 4] = [12, 12, 8, 6];
@@ -1208,8 +1208,15 @@ pub(super) const VARIANT_AMX: QGemmVariant = QGemmVariant {
 };
 
 /// The last AMX block of `B` may read up to 16 quads of 256 bytes past the panels.
-const SIMD_AMX: Simd =
-    Simd { layout: Layout::Vnni, lanes: 16, max_nv: 4, panel: panel_amx, rowsums, pad: 16 * 256 };
+const SIMD_AMX: Simd = Simd {
+    layout: Layout::Vnni,
+    lanes: 16,
+    max_nv: 4,
+    panel: panel_amx,
+    rowsums,
+    widen: None,
+    pad: 16 * 256,
+};
 
 /// Below this reduction length the VNNI tiles are used (a 64-byte AMX block would be mostly
 /// padding).

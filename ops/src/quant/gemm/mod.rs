@@ -400,10 +400,11 @@ enum Layout {
     /// Per panel of `w` columns and per K quad `q`: `w` groups of 4 bytes
     /// `u = w[j][4q + t] ^ 0x80` (`t = 0..4`), zero past `k` and past `n`. For `vpdpbusd`.
     Vnni,
-    /// Per 8-column panel and per K quad: two 32-byte vectors of 8 int16 pairs; vector `h`,
-    /// lane `2c + e` holds `(w[8p + 4h + c][4q + 2e], w[..][4q + 2e + 1])`. For `vpmaddwd` against
-    /// a broadcast of 4 activations widened to int16 (even lanes take `a0, a1`, odd `a2, a3`).
-    I16x8,
+    /// Per panel of `nv` 8-column vectors and per K pair `p` (`2 · k.div_ceil(4)` pairs, zero
+    /// past `k` and past `n`): `nv` vectors of 8 int16 pairs; vector `v`, lane `c` holds
+    /// `(w[j0 + 8v + c][2p], w[..][2p + 1])`. For `vpmaddwd` against a broadcast int16 pair of
+    /// the activations, which the driver widens once per row block ([`Simd::widen`]).
+    I16Pair,
 }
 
 /// The kernels and geometry of one SIMD variant.
@@ -418,6 +419,8 @@ struct Simd {
     panel: PanelFn,
     /// Row sums of `A` (VNNI layouts only).
     rowsums: RowSumFn,
+    /// Widens a row block of `A` to int16 for [`PanelArgs::a16`] (the `I16Pair` layout), or none.
+    widen: Option<WidenFn>,
     /// Zero bytes after the last panel that the kernels may read (AMX loads whole 16-quad
     /// blocks of `B` even when fewer quads remain).
     pad: usize,
@@ -449,6 +452,8 @@ struct PanelArgs {
     ncols: usize,
     /// The packed panel (`k.div_ceil(4)` quads).
     b: *const u8,
+    /// The block's rows widened to int16, `4 * k.div_ceil(4)` apart (`I16Pair` layout), or null.
+    a16: *const i16,
     /// `-128 * rowsum` for each row of the block (VNNI layouts), or null.
     rowterm: *const i32,
     /// `col_sums[j0..]` (zero-padded to a multiple of 16 columns).
@@ -472,6 +477,18 @@ type PanelFn = unsafe fn(p: &PanelArgs, out: &Out);
 /// writable values; the CPU supports the variant.
 type RowSumFn = unsafe fn(a: *const i8, lda: usize, k: usize, rows: usize, out: *mut i32);
 
+/// Writes rows `r < rows` of `a` (`k` bytes each, `lda` apart) sign-extended to int16 at
+/// `out + r * 4 * k.div_ceil(4)`, zero-filled from `k` to `4 * k.div_ceil(4)`.
+///
+/// # Safety
+/// `a` points at `rows` rows of `k` readable bytes, `lda` apart; `out` has
+/// `rows * 4 * k.div_ceil(4)` writable values; the CPU supports the variant.
+type WidenFn = unsafe fn(a: *const i8, lda: usize, k: usize, rows: usize, out: *mut i16);
+
+/// Int16 values of the stack buffer the driver widens a row block of `A` into (48 KiB); row
+/// blocks of widening variants are cut to fit it (deeper `k` falls back to a heap buffer).
+const WIDE_LEN: usize = 24576;
+
 /// Where the driver's tiles go.
 enum Out<'a> {
     Q8 { c: *mut i8, ldc: usize, ep: &'a QEpilogue<'a> },
@@ -489,7 +506,7 @@ fn panels(s: &Simd, n: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
 fn quad_bytes(s: &Simd) -> usize {
     match s.layout {
         Layout::Vnni => 4,
-        Layout::I16x8 => 8,
+        Layout::I16Pair => 8,
     }
 }
 
@@ -519,14 +536,14 @@ fn pack_simd(s: &Simd, n: usize, k: usize, w: &[i8]) -> Vec<u8> {
                         }
                     }
                 }
-                Layout::I16x8 => {
-                    for h in 0..2 {
-                        for l in 0..8 {
-                            let (c, e) = (4 * h + l / 2, l % 2);
+                Layout::I16Pair => {
+                    for e in 0..2 {
+                        for c in 0..pw {
+                            let (v, l) = (c / 8, c % 8);
                             for t in 0..2 {
-                                let v = get(j0 + c, 4 * q + 2 * e + t) as i16;
-                                let at = base + q * 64 + h * 32 + l * 4 + t * 2;
-                                out[at..at + 2].copy_from_slice(&v.to_le_bytes());
+                                let x = get(j0 + c, 4 * q + 2 * e + t) as i16;
+                                let at = base + q * pw * 8 + e * pw * 4 + v * 32 + l * 4 + t * 2;
+                                out[at..at + 2].copy_from_slice(&x.to_le_bytes());
                             }
                         }
                     }
@@ -562,9 +579,27 @@ unsafe fn drive(s: &Simd, m: usize, a: *const i8, lda: usize, b: &PackedQB, out:
     let mut rowterm = [0i32; ROW_BLOCK];
     let mut acc = AccBuf([0; MAX_ACC]);
     let flip = s.layout == Layout::Vnni;
+    // Widening variants: blocks of at most WIDE_LEN int16 values (at least one row).
+    let kp = 4 * kq;
+    let block = match s.widen {
+        // A multiple of 6 (the widest tile height) where the buffer allows one.
+        Some(_) => row_block(k).min(match WIDE_LEN / kp.max(1) {
+            cap @ 0..=5 => cap.max(1),
+            cap => cap / 6 * 6,
+        }),
+        None => row_block(k),
+    };
+    let mut wide_stack = std::mem::MaybeUninit::<[i16; WIDE_LEN]>::uninit();
+    let mut wide_heap = Vec::new();
+    let wide: *mut i16 = if s.widen.is_some() && block * kp > WIDE_LEN {
+        wide_heap.resize(block * kp, 0i16);
+        wide_heap.as_mut_ptr()
+    } else {
+        wide_stack.as_mut_ptr().cast()
+    };
     let mut r0 = 0;
     while r0 < m {
-        let rows = row_block(k).min(m - r0);
+        let rows = block.min(m - r0);
         // SAFETY: rows r0..r0 + rows are inside A (caller).
         let ab = unsafe { a.add(r0 * lda) };
         if flip {
@@ -573,6 +608,11 @@ unsafe fn drive(s: &Simd, m: usize, a: *const i8, lda: usize, b: &PackedQB, out:
             for x in rowterm.iter_mut().take(rows) {
                 *x = x.wrapping_mul(-128);
             }
+        }
+        if let Some(widen) = s.widen {
+            // SAFETY: the block's rows are inside A; `wide` holds block * kp >= rows * kp
+            // values (the stack buffer when that fits WIDE_LEN, else the heap one).
+            unsafe { widen(ab, lda, k, rows, wide) };
         }
         for (j0, nv) in panels(s, n) {
             let p = PanelArgs {
@@ -587,6 +627,7 @@ unsafe fn drive(s: &Simd, m: usize, a: *const i8, lda: usize, b: &PackedQB, out:
                 // The panel at j0 starts j0 * kq * quad_bytes into the packed data, whose length
                 // packed_len covers every panel (checked by check_simd).
                 b: bp.wrapping_add(j0 * kq * quad_bytes(s)),
+                a16: if s.widen.is_some() { wide } else { std::ptr::null() },
                 rowterm: if flip { rowterm.as_ptr() } else { std::ptr::null() },
                 colsum: b.col_sums[j0..].as_ptr(),
                 acc: &mut acc,
