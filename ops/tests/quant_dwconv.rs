@@ -344,3 +344,31 @@ fn qdwconv_requant_edges() {
         }
     }
 }
+
+/// The double rounding's only saturating product, `acc == M == i32::MIN` (a multiplier no
+/// calibrated scale gives, but the requantisation accepts), next to `M = i32::MIN` with other
+/// accumulators and ordinary channels: inputs at the zero point make `acc` the bias exactly,
+/// so biases `i32::MIN`, `i32::MIN + 1`, `i32::MAX` and small ones reach the multiply.
+#[test]
+fn qdwconv_saturating_multiplier() {
+    let mut rng = Rng::new(7);
+    for (c, stride) in [(41usize, 1usize), (40, 2), (24, 1)] {
+        let s = shape(6, 7, c, 3, stride, Pad4::same(1));
+        for rounding in [Rounding::Double, Rounding::Single] {
+            for zp_in in [-128, 0, 9] {
+                let multiplier: Vec<i32> =
+                    (0..c).map(|i| [i32::MIN, 1 << 30, i32::MIN, i32::MAX][i % 4]).collect();
+                // Shifts vary across the channels whose bias is i32::MIN (every fifth): a right shift
+                // makes the saturated i32::MAX and a wrapped i32::MIN give different bytes.
+                let shift: Vec<i32> = (0..c).map(|i| [-1, 0, -5, -31, 30, 3][i / 5 % 6]).collect();
+                let rq = Requant { multiplier, shift, zp_out: 3, act_min: -128, act_max: 127, rounding };
+                let input = vec![zp_in as i8; s.h * s.w * c];
+                let wt: Vec<i8> = (0..c * 9).map(|_| rng.below(255) as i8).map(|w| w.max(-127)).collect();
+                let bias: Vec<i32> =
+                    (0..c).map(|i| [i32::MIN, i32::MIN + 1, i32::MAX, -5, 0][i % 5]).collect();
+                compare(&s, &input, zp_in, &wt, &bias, &rq, 0..s.oh, &mut rng)
+                    .unwrap_or_else(|e| panic!("c {c} stride {stride} {rounding:?} zp_in {zp_in}: {e}"));
+            }
+        }
+    }
+}

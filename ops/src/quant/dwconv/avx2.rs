@@ -54,6 +54,8 @@ unsafe fn run(
         // (0 = read them from the shape).
         unsafe {
             match (s.kh, s.kw, s.sw) {
+                (3, 3, 1) if row_cols(s, 1) <= MAX_COLS3 => body3::<1>(s, input, zp, w, bias, rq, out, rows),
+                (3, 3, 2) if row_cols(s, 2) <= MAX_COLS3 => body3::<2>(s, input, zp, w, bias, rq, out, rows),
                 (3, 3, 1) => body::<3, 3, 1>(s, input, zp, w, bias, rq, out, rows),
                 (3, 3, 2) => body::<3, 3, 2>(s, input, zp, w, bias, rq, out, rows),
                 (5, 5, 1) => body::<5, 5, 1>(s, input, zp, w, bias, rq, out, rows),
@@ -302,5 +304,191 @@ unsafe fn pixel_generic(a: &Args, req: &Req256, gw: *const i8, s: &DwShape, ox: 
             }
         }
         store(a, req, a.dst.add(ox * a.c), acc);
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// 3x3 kernels: the column vectors of a whole output row, then branch-free pixels.
+
+/// Most column vectors of one output row of the 3x3 path (`(ow − 1) · SW + 3`); wider rows
+/// take the blocked [`body`].
+#[cfg(target_arch = "x86_64")]
+const MAX_COLS3: usize = 232;
+
+/// Input columns (padding included) that one output row of a 3x3 kernel at stride `sw` reads.
+#[cfg(target_arch = "x86_64")]
+fn row_cols(s: &DwShape, sw: usize) -> usize {
+    s.ow.saturating_sub(1) * sw + 3
+}
+
+/// One output row and channel group of the 3x3 path.
+#[cfg(target_arch = "x86_64")]
+struct Row3 {
+    /// Input rows `iy0 .. iy0 + 3` at channel `ch` (or the zero-point row), column strides.
+    rp: [*const i8; 3],
+    cs: [usize; 3],
+    /// Image width and left padding.
+    w: isize,
+    pad_left: isize,
+    /// Channel stride of the output and the output row at channel `ch`.
+    c: usize,
+    dst: *mut i8,
+    ow: usize,
+    /// Channels of this group (8 unless the last group is partial).
+    n: usize,
+    /// `(zp, zp)` int16 pairs: a padded column.
+    zq: __m256i,
+    /// Corrected bias.
+    bv: __m256i,
+    /// Weights of kernel column `kx`: rows 0 and 1 as int16 pairs, then row 2 paired with 0.
+    w01: [__m256i; 3],
+    w2: [__m256i; 3],
+}
+
+/// The 3x3 depthwise body: per output row and group of 8 channels, every column vector of the
+/// row is built once into a stack buffer (rows 0 and 1 interleaved as int16 pairs, row 2
+/// paired with zero; `(zp, zp)` for padded columns), then each output pixel is 6 `vpmaddwd`
+/// with memory operands, the requantisation and one 8-byte store, with no bounds test.
+///
+/// # Safety
+/// See [`super::QDwFn`]; `s.kh == s.kw == 3`, `s.sw == SW`, `row_cols(s, SW) <= MAX_COLS3`;
+/// the CPU supports AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn body3<const SW: usize>(
+    s: &DwShape,
+    input: &[i8],
+    zp: i32,
+    w: &PackedQDw,
+    bias: &[i32],
+    rq: &Requant,
+    out: &mut [i8],
+    rows: Range<usize>,
+) {
+    let c = s.c;
+    let zrow = [zp as i8; L];
+    let corr = _mm256_set1_epi32(zp);
+    let single = rq.rounding == crate::quant::Rounding::Single;
+    let mut cols = [_mm256_setzero_si256(); 2 * MAX_COLS3];
+    let (ip, wp, op) = (input.as_ptr(), w.data.as_ptr(), out.as_mut_ptr());
+    for (ri, oy) in rows.enumerate() {
+        let iy0 = (oy * s.sh) as isize - s.pad.top as isize;
+        for ch in (0..c).step_by(L) {
+            let n = (c - ch).min(L);
+            // SAFETY (whole group): as in `body` (bias copied for a partial group, wsum padded
+            // to whole groups, requant tables per channel, rows inside 0..h or the zero-point
+            // row read for n channels, group weights kw * nr = 6 vectors of 16 bytes at
+            // ch * 3 * 2 * 2, outputs inside the requested rows).
+            unsafe {
+                let mut bb = [0i32; L];
+                bb[..n].copy_from_slice(&bias[ch..ch + n]);
+                let b = _mm256_loadu_si256(bb.as_ptr() as *const __m256i);
+                let ws = _mm256_loadu_si256(w.wsum.as_ptr().add(ch) as *const __m256i);
+                let req = Req256::load(rq, ch, n);
+                let mut rp = [zrow.as_ptr(); 3];
+                let mut cs = [0usize; 3];
+                for ky in 0..3 {
+                    let iy = iy0 + ky as isize;
+                    if iy >= 0 && iy < s.h as isize {
+                        rp[ky] = ip.add(iy as usize * s.w * c + ch);
+                        cs[ky] = c;
+                    }
+                }
+                let gw = wp.add(ch * 3 * 2 * 2);
+                let wv = |t: usize| _mm256_cvtepi8_epi16(_mm_loadu_si128(gw.add(t * 16) as *const __m128i));
+                let a = Row3 {
+                    rp,
+                    cs,
+                    w: s.w as isize,
+                    pad_left: s.pad.left as isize,
+                    c,
+                    dst: op.add(ri * s.ow * c + ch),
+                    ow: s.ow,
+                    n,
+                    zq: _mm256_set1_epi16(zp as i16),
+                    bv: _mm256_sub_epi32(b, _mm256_mullo_epi32(ws, corr)),
+                    w01: [wv(0), wv(2), wv(4)],
+                    w2: [wv(1), wv(3), wv(5)],
+                };
+                build_cols3(&a, row_cols(s, SW), cols.as_mut_ptr());
+                match (single, n == L) {
+                    (false, true) => row3::<SW, false, true>(&a, &req, cols.as_ptr()),
+                    (false, false) => row3::<SW, false, false>(&a, &req, cols.as_ptr()),
+                    (true, true) => row3::<SW, true, true>(&a, &req, cols.as_ptr()),
+                    (true, false) => row3::<SW, true, false>(&a, &req, cols.as_ptr()),
+                }
+            }
+        }
+    }
+}
+
+/// Writes the `ncols` column vector pairs of one output row (image columns `−pad_left ..`)
+/// to `cols`: `cols[2j]` rows 0 and 1, `cols[2j + 1]` row 2 and zero.
+///
+/// # Safety
+/// `a`'s row pointers are valid for `a.n` channels of every image column; `cols` has room for
+/// `2 · ncols` vectors; AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn build_cols3(a: &Row3, ncols: usize, cols: *mut __m256i) {
+    let z = _mm_setzero_si128();
+    // SAFETY: columns are read only inside the image (0 <= ix < w); cols has 2 * ncols slots.
+    unsafe {
+        for j in 0..ncols {
+            let ix = j as isize - a.pad_left;
+            let (p01, p2) = if ix >= 0 && ix < a.w {
+                let ix = ix as usize;
+                let x0 = load8(a.rp[0].add(ix * a.cs[0]), a.n);
+                let x1 = load8(a.rp[1].add(ix * a.cs[1]), a.n);
+                let x2 = load8(a.rp[2].add(ix * a.cs[2]), a.n);
+                (
+                    _mm256_cvtepi8_epi16(_mm_unpacklo_epi8(x0, x1)),
+                    _mm256_cvtepi8_epi16(_mm_unpacklo_epi8(x2, z)),
+                )
+            } else {
+                (a.zq, a.zq)
+            };
+            _mm256_store_si256(cols.add(2 * j), p01);
+            _mm256_store_si256(cols.add(2 * j + 1), p2);
+        }
+    }
+}
+
+/// The pixels of one output row and channel group from its column vectors.
+///
+/// # Safety
+/// `cols` holds the row's column vectors (`build_cols3`); `a.dst` is valid for `a.ow` pixels
+/// of `a.n` channels at stride `a.c`; `FULL == (a.n == 8)`; AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn row3<const SW: usize, const SINGLE: bool, const FULL: bool>(
+    a: &Row3,
+    req: &Req256,
+    cols: *const __m256i,
+) {
+    // SAFETY: pixel ox reads column vectors 2 (ox SW + kx) (+ 1), kx < 3, inside the row's
+    // ncols = (ow − 1) SW + 3; its store covers a.n bytes of pixel ox.
+    unsafe {
+        for ox in 0..a.ow {
+            let q = cols.add(2 * ox * SW);
+            let mut acc = a.bv;
+            for kx in 0..3 {
+                acc = _mm256_add_epi32(acc, _mm256_madd_epi16(*q.add(2 * kx), a.w01[kx]));
+                acc = _mm256_add_epi32(acc, _mm256_madd_epi16(*q.add(2 * kx + 1), a.w2[kx]));
+            }
+            let y = req.apply_k::<SINGLE>(acc);
+            let h = _mm_packs_epi32(_mm256_castsi256_si128(y), _mm256_extracti128_si256::<1>(y));
+            let bytes = _mm_packs_epi16(h, h);
+            let p = a.dst.add(ox * a.c);
+            if FULL {
+                _mm_storel_epi64(p as *mut __m128i, bytes);
+            } else {
+                let mut t = [0i8; 16];
+                _mm_storeu_si128(t.as_mut_ptr() as *mut __m128i, bytes);
+                std::ptr::copy_nonoverlapping(t.as_ptr(), p, a.n);
+            }
+        }
     }
 }

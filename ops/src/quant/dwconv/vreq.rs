@@ -677,7 +677,7 @@ mod x86 {
             let any_sat = _mm256_movemask_epi8(sat) != 0;
             Req256 {
                 m,
-                m_odd: _mm256_srli_epi64(m, 32),
+                m_odd: _mm256_shuffle_epi32::<0xF5>(m),
                 left,
                 right,
                 rmask,
@@ -708,13 +708,47 @@ mod x86 {
             _mm256_min_epi32(_mm256_max_epi32(_mm256_add_epi32(t, self.zp), self.lo), self.hi)
         }
 
+        /// [`Req256::apply`] with the rounding fixed at compile time and no run-time flag
+        /// tested: the left shift is always applied (a shift by 0 is the identity), and the
+        /// double rounding's saturation (`x == M == i32::MIN`, the only product whose rounded
+        /// high half wraps to `i32::MIN`) is fixed on the result by XOR with all-ones.
+        ///
+        /// # Safety
+        /// The CPU supports AVX2.
+        #[target_feature(enable = "avx2")]
+        #[inline]
+        pub(crate) unsafe fn apply_k<const SINGLE: bool>(&self, x: __m256i) -> __m256i {
+            let t = if SINGLE {
+                let ev = _mm256_add_epi64(_mm256_mul_epi32(x, self.m), self.rnd_e);
+                let od = _mm256_add_epi64(
+                    _mm256_mul_epi32(_mm256_shuffle_epi32::<0xF5>(x), self.m_odd),
+                    self.rnd_o,
+                );
+                let ev = clamp_i32_64(srav64(ev, self.tot_e));
+                let od = clamp_i32_64(srav64(od, self.tot_o));
+                _mm256_blend_epi32(ev, _mm256_slli_epi64(od, 32), 0xaa)
+            } else {
+                let x = _mm256_sllv_epi32(x, self.left);
+                let nudge = _mm256_set1_epi64x(1 << 30);
+                let ev = _mm256_add_epi64(_mm256_mul_epi32(x, self.m), nudge);
+                let od =
+                    _mm256_add_epi64(_mm256_mul_epi32(_mm256_shuffle_epi32::<0xF5>(x), self.m_odd), nudge);
+                let t = _mm256_blend_epi32(_mm256_srli_epi64(ev, 31), _mm256_slli_epi64(od, 1), 0xaa);
+                let t = _mm256_xor_si256(t, _mm256_cmpeq_epi32(t, _mm256_set1_epi32(i32::MIN)));
+                let q = _mm256_srav_epi32(t, self.right);
+                let rem = _mm256_add_epi32(_mm256_and_si256(t, self.rmask), _mm256_srai_epi32(t, 31));
+                _mm256_sub_epi32(q, _mm256_cmpgt_epi32(rem, self.rhalf))
+            };
+            _mm256_min_epi32(_mm256_max_epi32(_mm256_add_epi32(t, self.zp), self.lo), self.hi)
+        }
+
         #[target_feature(enable = "avx2")]
         #[inline]
         fn double(&self, x: __m256i) -> __m256i {
             let x = if self.shl { _mm256_sllv_epi32(x, self.left) } else { x };
             let nudge = _mm256_set1_epi64x(1 << 30);
             let ev = _mm256_add_epi64(_mm256_mul_epi32(x, self.m), nudge);
-            let od = _mm256_add_epi64(_mm256_mul_epi32(_mm256_srli_epi64(x, 32), self.m_odd), nudge);
+            let od = _mm256_add_epi64(_mm256_mul_epi32(_mm256_shuffle_epi32::<0xF5>(x), self.m_odd), nudge);
             // Bits 31..62 of each product: the low dword after a logical shift right by 31, the
             // high dword after a shift left by 1.
             let mut t = _mm256_blend_epi32(_mm256_srli_epi64(ev, 31), _mm256_slli_epi64(od, 1), 0xaa);

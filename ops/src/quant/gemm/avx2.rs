@@ -333,7 +333,7 @@ impl Mq {
         Mq {
             single: rounding == Rounding::Single,
             m,
-            m_odd: _mm256_srli_epi64::<32>(m),
+            m_odd: _mm256_shuffle_epi32::<0xF5>(m),
             lsh: _mm256_and_si256(_mm256_max_epi32(shift, zero), _mm256_set1_epi32(31)),
             rsh,
             rmask,
@@ -729,14 +729,15 @@ impl Mq {
         if SINGLE {
             let pe = _mm256_add_epi64(_mm256_mul_epi32(x, self.m), self.rnd_e);
             let re = clamp_i32(sra64(pe, self.tot_e));
-            let po = _mm256_add_epi64(_mm256_mul_epi32(_mm256_srli_epi64::<32>(x), self.m_odd), self.rnd_o);
+            let po =
+                _mm256_add_epi64(_mm256_mul_epi32(_mm256_shuffle_epi32::<0xF5>(x), self.m_odd), self.rnd_o);
             let ro = clamp_i32(sra64(po, self.tot_o));
             _mm256_blend_epi32::<0b1010_1010>(re, _mm256_slli_epi64::<32>(ro))
         } else {
             let x = _mm256_sllv_epi32(x, self.lsh);
             let nudge = _mm256_set1_epi64x(1 << 30);
             let pe = _mm256_add_epi64(_mm256_mul_epi32(x, self.m), nudge);
-            let po = _mm256_add_epi64(_mm256_mul_epi32(_mm256_srli_epi64::<32>(x), self.m_odd), nudge);
+            let po = _mm256_add_epi64(_mm256_mul_epi32(_mm256_shuffle_epi32::<0xF5>(x), self.m_odd), nudge);
             let t =
                 _mm256_blend_epi32::<0b1010_1010>(_mm256_srli_epi64::<31>(pe), _mm256_slli_epi64::<1>(po));
             let t = _mm256_xor_si256(t, _mm256_cmpeq_epi32(t, _mm256_set1_epi32(i32::MIN)));
