@@ -2,8 +2,9 @@
 //! symmetric quantization of hybrid kernels (§6, `SymmetricQuantizeFloats`).
 //!
 //! Each function has a plain scalar reference (`*_scalar`) and runs an AVX-512 loop when the
-//! CPU has AVX-512 (the `*_isa` forms take an [`Isa`] cap, for tests and benches); results are
-//! bit-identical to the reference.
+//! CPU has AVX-512 (the `*_isa` forms take an [`Isa`] cap, for tests and benches); the input
+//! QUANTIZE (`quantize_nchw_to_nhwc_i8`) also has an AVX2 loop (f64 division, 8 lanes). Results
+//! are bit-identical to the reference.
 
 use crate::quant::requant::round_half_away;
 use crate::quant::QuantParams;
@@ -14,6 +15,10 @@ use std::arch::x86_64::*;
 
 fn use_avx512(isa: Isa) -> bool {
     isa >= Isa::Avx512 && Isa::Avx512.is_supported()
+}
+
+fn use_avx2(isa: Isa) -> bool {
+    isa >= Isa::Avx2 && Isa::Avx2.is_supported()
 }
 
 /// `out[i] = q.quantize(x[i], -128, 127)`: `clamp(round_half_away(x / scale) + zp, −128, 127)`
@@ -197,6 +202,12 @@ pub fn quantize_nchw_to_nhwc_i8_isa(
         unsafe { quantize_nchw_avx512(src, c, hw, q, out) };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if use_avx2(isa) {
+        // SAFETY: AVX2 is supported; the lengths agree.
+        unsafe { quantize_nchw_avx2(src, c, hw, q, out) };
+        return;
+    }
     let _ = isa;
     quantize_nchw_to_nhwc_i8_scalar(src, c, hw, q, out)
 }
@@ -211,6 +222,73 @@ pub fn quantize_nchw_to_nhwc_i8_scalar(src: &[f32], c: usize, hw: usize, q: Quan
         for p in 0..hw {
             out[p * c + ch] = q.quantize(src[ch * hw + p], -128, 127) as i8;
         }
+    }
+}
+
+/// AVX2 QUANTIZE of 8 lanes exactly as the scalar reference: the f64 division, round half
+/// away from zero (truncate, then step away where `|frac| >= 0.5`), NaN to 0, the clamp of the
+/// rounded quotient to `[-128 - zp, 127 - zp]` (an integer, so the same as clamping after
+/// adding `zp`), then `+ zp`. Returns the 8 int32 results.
+///
+/// # Safety
+/// The CPU supports AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn quantize8_avx2(v: __m256, scale: __m256d, lo: __m256d, hi: __m256d, zp: __m256i) -> __m256i {
+    let (half, sign, one) = (_mm256_set1_pd(0.5), _mm256_set1_pd(-0.0), _mm256_set1_pd(1.0));
+    let mut r = [_mm_setzero_si128(); 2];
+    for (h, r) in r.iter_mut().enumerate() {
+        let f = if h == 0 { _mm256_castps256_ps128(v) } else { _mm256_extractf128_ps::<1>(v) };
+        let d = _mm256_div_pd(_mm256_cvtps_pd(f), scale);
+        let t = _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(d);
+        let frac = _mm256_andnot_pd(sign, _mm256_sub_pd(d, t));
+        let away = _mm256_cmp_pd::<_CMP_GE_OQ>(frac, half);
+        let step = _mm256_and_pd(away, _mm256_or_pd(_mm256_and_pd(d, sign), one));
+        let t = _mm256_add_pd(t, step);
+        // NaN -> 0 (then + zp); infinities clamp.
+        let t = _mm256_and_pd(t, _mm256_cmp_pd::<_CMP_ORD_Q>(d, d));
+        *r = _mm256_cvtpd_epi32(_mm256_min_pd(_mm256_max_pd(t, lo), hi));
+    }
+    _mm256_add_epi32(_mm256_set_m128i(r[1], r[0]), zp)
+}
+
+/// 8 pixels at a time: each plane's 8 values are quantized in a register, packed to bytes and
+/// written to their interleaved places; the last partial block goes through a stack copy.
+///
+/// # Safety
+/// The CPU supports AVX2; `src.len() == out.len() == c · hw`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn quantize_nchw_avx2(src: &[f32], c: usize, hw: usize, q: QuantParams, out: &mut [i8]) {
+    let scale = _mm256_set1_pd(q.scale as f64);
+    let lo = _mm256_set1_pd((-128 - q.zero_point as i64) as f64);
+    let hi = _mm256_set1_pd((127 - q.zero_point as i64) as f64);
+    let zp = _mm256_set1_epi32(q.zero_point);
+    let mut p = 0;
+    while p < hw {
+        let np = (hw - p).min(8);
+        for ch in 0..c {
+            let plane = &src[ch * hw + p..ch * hw + p + np];
+            let mut buf = [0f32; 8];
+            let ptr = if np == 8 {
+                plane.as_ptr()
+            } else {
+                buf[..np].copy_from_slice(plane);
+                buf.as_ptr()
+            };
+            // SAFETY: ptr has 8 values (a full block of the plane, or buf); tmp 16 bytes.
+            let bytes = unsafe {
+                let y = quantize8_avx2(_mm256_loadu_ps(ptr), scale, lo, hi, zp);
+                let h = _mm_packs_epi32(_mm256_castsi256_si128(y), _mm256_extracti128_si256::<1>(y));
+                let mut tmp = [0i8; 16];
+                _mm_storeu_si128(tmp.as_mut_ptr().cast(), _mm_packs_epi16(h, h));
+                tmp
+            };
+            for (j, &b) in bytes[..np].iter().enumerate() {
+                out[(p + j) * c + ch] = b;
+            }
+        }
+        p += np;
     }
 }
 
