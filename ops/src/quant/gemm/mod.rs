@@ -10,8 +10,9 @@
 //! an add is fused) and [`qgemm_f32`] rescales it to float.
 //!
 //! # Variants
-//! Every kernel is listed in [`VARIANTS`]: the scalar reference first, then AVX2 (int8 widened
-//! to int16 and `vpmaddwd`; no `vpmaddubsw`, whose int16 saturation would be wrong), AVX-VNNI
+//! Every kernel is listed in [`VARIANTS`]: the scalar reference first, then AVX2 (weights packed
+//! as int16 pairs, each row block of `A` widened to int16 once, `vpmaddwd` on 6x16 tiles; see
+//! the `avx2` module for why not `vpmaddubsw`), AVX-VNNI
 //! (ymm `vpdpbusd`), AVX-512 VNNI (zmm `vpdpbusd`) and AMX-INT8 (`tdpbsud` tiles, with the
 //! AVX-512 VNNI tiles for the rows past a multiple of 16 and for `k < 64`). [`PackedQB::pack`]
 //! picks the last supported one under the cap except AMX (opt-in through
@@ -33,6 +34,11 @@
 //! | 49 x 960 x 160 + add | 337 | 211 | 128 | 50 | |
 //! | 49 x 320 x 1280 | 561 | 259 | 140 | 50 | 2.4 |
 //! | 1 x 1280 x 1000 | 73 | 84 | 42 | 19 | |
+//!
+//! The AVX2 column is the former 4x8 kernel. The 6x16 int16-pair kernel on AMD EPYC Zen 3
+//! (family 25 model 1, 1 thread, min of 30): 27 GMAC/s at 12544 x 16 x 96, 35 at 3136 x 24 x
+//! 144, 65 at 196 x 576 x 96 + add, 69 at 49 x 320 x 1280 (the 4x8 kernel there: 13, 17, 35,
+//! 38).
 //!
 //! Short reductions (`k <= 32`, the 112x112 and 56x56 layers) are bound by the exact
 //! requantisation (about 14 vector operations per 16 outputs), not by the multiplies.
