@@ -569,24 +569,31 @@ mod x86 {
             i0 += qb;
         }
     }
-    /// Vector `exp(x)` for `x <= 0`, the same steps as [`super::exp_nonpositive`].
+    /// Vector `exp(x)` for `x <= 0` (the arguments are `s - max(s)`; the clamp at -87 only
+    /// tames `-inf`): `n = round(x log2 e)` by adding `1.5 * 2^23 + 127`, whose low mantissa
+    /// bits then hold `n + 127` (one shift gives `2^n`), `r = x - n ln2` with one rounded
+    /// `ln2`, and the degree-5 minimax polynomial of `silu256` for `exp(r)` (about 1 ulp;
+    /// 11 vector operations against 15 for the degree-6 Taylor steps of
+    /// [`super::exp_nonpositive`], whose results it matches within the attention tolerance).
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     fn exp256(x: __m256) -> __m256 {
-        // The arguments are `s - max(s)` (never positive); the clamp only tames `-inf`.
+        const C1: f32 = 0.999_999_7;
+        const C2: f32 = 0.499_991_5;
+        const C3: f32 = 0.166_676_52;
+        const C4: f32 = 0.041_897_822;
+        const C5: f32 = 0.008_289_291;
         let x = _mm256_max_ps(x, _mm256_set1_ps(-87.0));
-        let magic = _mm256_set1_ps(12_582_912.0);
-        let t = _mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), magic);
-        let nf = _mm256_sub_ps(t, magic);
-        let ni = _mm256_sub_epi32(_mm256_castps_si256(t), _mm256_castps_si256(magic));
-        let r = _mm256_fnmadd_ps(nf, _mm256_set1_ps(0.693_145_75), x);
-        let r = _mm256_fnmadd_ps(nf, _mm256_set1_ps(1.428_606_8e-6), r);
-        let mut y = _mm256_set1_ps(1.0 / 720.0);
-        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-            y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(c));
+        let magic = _mm256_set1_ps(12_583_039.0);
+        let k = _mm256_fmadd_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E), magic);
+        let n = _mm256_sub_ps(k, magic);
+        let two_n = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_castps_si256(k), 23));
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(std::f32::consts::LN_2), x);
+        let mut p = _mm256_fmadd_ps(_mm256_set1_ps(C5), r, _mm256_set1_ps(C4));
+        for c in [C3, C2, C1, 1.0] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
         }
-        let two_n = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(ni, _mm256_set1_epi32(127)), 23));
-        _mm256_mul_ps(y, two_n)
+        _mm256_mul_ps(p, two_n)
     }
 
     /// AVX2 scores of queries `g * 4..g * 4 + 4` against keys `v0 * 8..(v0 + NV) * 8`.
@@ -628,26 +635,28 @@ mod x86 {
         }
     }
 
-    /// AVX2 `p v` for queries `g * 4..g * 4 + 4`, lanes `c0 * 8..(c0 + NC) * 8`.
+    /// AVX2 `p v` for queries `q0..q0 + Q`, lanes `c0 * 8..(c0 + NC) * 8`.
     ///
     /// # Safety
-    /// As [`pv_tile`] with 8-float vectors and `g < 2`; the CPU supports AVX2 and FMA.
+    /// As [`pv_tile`] with 8-float vectors and `q0 + Q <= QUERY_BLOCK`; the CPU supports AVX2
+    /// and FMA.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn pv_tile8<const NC: usize>(
+    unsafe fn pv_tile8<const Q: usize, const NC: usize>(
         blk: &mut Block,
         v: *const f32,
         hp: usize,
         valid: usize,
         c0: usize,
-        g: usize,
+        q0: usize,
     ) {
-        let mut acc = [[_mm256_setzero_ps(); NC]; 4];
+        let g4 = q0;
+        let mut acc = [[_mm256_setzero_ps(); NC]; Q];
         // SAFETY: accesses stay within the caller's bounds (see `# Safety`).
         unsafe {
             for (b, row) in acc.iter_mut().enumerate() {
                 for (c, x) in row.iter_mut().enumerate() {
-                    *x = _mm256_loadu_ps(blk.acc[g * 4 + b].as_ptr().add((c0 + c) * 8));
+                    *x = _mm256_loadu_ps(blk.acc[g4 + b].as_ptr().add((c0 + c) * 8));
                 }
             }
             let mut vp = v.add(c0 * 8);
@@ -657,7 +666,7 @@ mod x86 {
                     *x = _mm256_loadu_ps(vp.add(c * 8));
                 }
                 for (b, row) in acc.iter_mut().enumerate() {
-                    let pv = _mm256_set1_ps(*blk.s.get_unchecked(g * 4 + b).get_unchecked(jj));
+                    let pv = _mm256_set1_ps(*blk.s.get_unchecked(g4 + b).get_unchecked(jj));
                     for (c, x) in row.iter_mut().enumerate() {
                         *x = _mm256_fmadd_ps(pv, vv[c], *x);
                     }
@@ -666,7 +675,7 @@ mod x86 {
             }
             for (b, row) in acc.iter().enumerate() {
                 for (c, x) in row.iter().enumerate() {
-                    _mm256_storeu_ps(blk.acc[g * 4 + b].as_mut_ptr().add((c0 + c) * 8), *x);
+                    _mm256_storeu_ps(blk.acc[g4 + b].as_mut_ptr().add((c0 + c) * 8), *x);
                 }
             }
         }
@@ -803,12 +812,14 @@ mod x86 {
                         for g in 0..QUERY_BLOCK / 4 {
                             let mut c0 = 0;
                             while c0 + 2 <= chunks {
-                                pv_tile8::<2>(&mut blk, vb, hp, valid, c0, g);
+                                pv_tile8::<4, 2>(&mut blk, vb, hp, valid, c0, g * 4);
                                 c0 += 2;
                             }
-                            if chunks > c0 {
-                                pv_tile8::<1>(&mut blk, vb, hp, valid, c0, g);
-                            }
+                        }
+                        // An odd last chunk for all 8 queries at once: 8 FMA chains (4 would
+                        // leave the FMA pipes waiting on their latency).
+                        if chunks % 2 == 1 {
+                            pv_tile8::<8, 1>(&mut blk, vb, hp, valid, chunks - 1, 0);
                         }
                     }
                 }
