@@ -1,9 +1,12 @@
-//! AVX2 + FMA depthwise convolution: 8 channels per ymm, taps of one channel group held in
-//! registers across an output row, `vmaskmov` loads/stores for the channel tail.
+//! AVX2 + FMA depthwise convolution: 8 channels per ymm, one channel group at a time over a
+//! chunk of output rows, blocks of output pixels that stream each input column into every
+//! accumulator that needs it.
 //!
-//! Why it wins: per tap and 8 channels the interior loop issues one (masked) input load and one
-//! FMA, with the weights already in registers. Indicative figures (Intel(R) Xeon(R) Processor,
-//! model 167, best of 15 runs on a shared 2-core VM) are in the docs of `VARIANT`.
+//! Why it wins: per block of `P` pixels and kernel row, the interior loop loads the row's `KW`
+//! weights and `(P - 1) * SW + KW` input columns once each and issues `P * KW` FMAs on `P`
+//! independent chains; the border blocks are the same code with a per-column bounds check.
+//! Full channel groups use plain loads and stores (`vmaskmovps` stores are microcoded on AMD
+//! Zen); only a partial last group is masked. Indicative figures are in the docs of `VARIANT`.
 
 use super::{interior_x, DwShape, DwVariant, PackedDw};
 use crate::{Activation, Isa};
@@ -13,14 +16,12 @@ use std::ops::Range;
 use std::arch::x86_64::*;
 
 const L: usize = 8;
-/// Largest compile-time tap count kept in registers.
-const MAX_TAPS: usize = 25;
 
 /// `f32_dwconv_c8_avx2`.
 ///
-/// Indicative (Intel(R) Xeon(R) Processor, model 167, best of 15 runs, shared 2-core VM):
-/// 29-33 GFLOP/s on 3x3 s1 layers that fit L2, 36 GFLOP/s on 5x5, 15-24 GFLOP/s on stride 2;
-/// 2 pixels per block (9 weights + 2 accumulators + 4 columns fit the 16 ymm registers).
+/// Indicative (AMD EPYC Zen 3, family 25 model 1, min of 30 runs, shared 2-core VM, ReLU6,
+/// padding k/2): see the commit messages of `ops/src/f32/dwconv/avx2.rs` for the figures per
+/// shape.
 pub(super) const VARIANT: DwVariant = DwVariant { name: "f32_dwconv_c8_avx2", isa: Isa::Avx2, lanes: L, run };
 
 /// # Safety
@@ -36,28 +37,27 @@ unsafe fn run(
     out: &mut [f32],
     rows: Range<usize>,
 ) {
-    // SAFETY: forwarded preconditions; each arm's constants equal the shape's kh, kw, sw
-    // (0 means "read it from the shape at run time"), FULL is true iff c is a multiple of 8.
+    // SAFETY: forwarded preconditions; each arm's constants equal the shape's kh, kw, sw.
     unsafe {
-        match (s.kh, s.kw, s.sw, s.c % L == 0) {
-            (3, 3, 1, true) => body::<3, 3, 1, true>(s, input, w, bias, act, silu, out, rows),
-            (3, 3, 2, true) => body::<3, 3, 2, true>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 1, true) => body::<5, 5, 1, true>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 2, true) => body::<5, 5, 2, true>(s, input, w, bias, act, silu, out, rows),
-            (3, 3, 1, false) => body::<3, 3, 1, false>(s, input, w, bias, act, silu, out, rows),
-            (3, 3, 2, false) => body::<3, 3, 2, false>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 1, false) => body::<5, 5, 1, false>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 2, false) => body::<5, 5, 2, false>(s, input, w, bias, act, silu, out, rows),
-            (_, _, _, true) => body::<0, 0, 0, true>(s, input, w, bias, act, silu, out, rows),
-            (_, _, _, false) => body::<0, 0, 0, false>(s, input, w, bias, act, silu, out, rows),
+        match (s.kh, s.kw, s.sw) {
+            (3, 3, 1) => body::<3, 3, 1, P3S1>(s, input, w, bias, act, silu, out, rows),
+            (3, 3, 2) => body::<3, 3, 2, P3S2>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 1) => body::<5, 5, 1, P5>(s, input, w, bias, act, silu, out, rows),
+            (5, 5, 2) => body::<5, 5, 2, P5>(s, input, w, bias, act, silu, out, rows),
+            _ => generic(s, input, w, bias, act, silu, out, rows),
         }
     }
 }
 
-/// Output pixels computed together on interior columns (independent FMA chains, shared loads).
-const PX: usize = 2;
-/// Room for the `(PX - 1) * SW + KW` input columns one block reads per kernel row.
-const MAX_COLS: usize = 16;
+/// Pixels per block on 3x3 stride 1: `P3S1` accumulators + 3 weights + columns in 16 ymm.
+const P3S1: usize = 8;
+/// Pixels per block on 3x3 stride 2.
+const P3S2: usize = 8;
+/// Pixels per block on 5x5 (5 weights of a kernel row + 8 accumulators + columns).
+const P5: usize = 8;
+/// Bytes of input and output rows one chunk of output rows should touch: each channel group
+/// walks the whole chunk, so the chunk stays in L2 (512 KiB on Zen 3) for the other groups.
+const CHUNK_BYTES: usize = 256 << 10;
 
 /// Load of the channel lanes of one pixel: all eight when `FULL`, else the lanes of `mask`.
 ///
@@ -116,20 +116,17 @@ unsafe fn silu_pixels<const FULL: bool>(p: *mut f32, stride: usize, n: usize, ma
     }
 }
 
-/// The kernel body, monomorphised for `KH x KW` taps at horizontal stride `SW`
-/// (`0` = generic: taken from `s`, weights read from memory per tap) and for `FULL`: `c` a
-/// multiple of 8, so every channel group is accessed with plain loads and stores.
-///
-/// Interior columns are computed `PX` pixels at a time; kernel rows outside the image are
-/// skipped per row, kernel columns outside it per tap (border columns only). Every pixel is the
-/// same FMA chain over its in-bounds taps in `(ky, kx)` order, whichever path computes it.
+/// The kernel body for a compile-time `KH x KW` kernel at horizontal stride `SW`, `P` pixels
+/// per block: output rows in chunks that fit L2, and within a chunk one channel group at a time
+/// over all its rows (the group's `KH` input rows stay in L1 from one output row to the next).
+/// Full groups run [`group`] with plain loads and stores, a partial last group with masks.
 ///
 /// # Safety
 /// See [`super::DwFn`]; the CPU supports AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)] // the DwFn signature
-unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const FULL: bool>(
+unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize>(
     s: &DwShape,
     input: &[f32],
     w: &PackedDw,
@@ -139,16 +136,289 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const FULL: bo
     out: &mut [f32],
     rows: Range<usize>,
 ) {
-    let fixed = KH != 0;
-    let (kh, kw, sw) = if fixed { (KH, KW, SW) } else { (s.kh, s.kw, s.sw) };
-    let (c, taps) = (s.c, kh * kw);
+    let c = s.c;
     let (ox_lo, ox_hi) = interior_x(s);
+    let (lo, hi) = act.bounds();
+    let row_bytes = (s.sh * s.w + s.ow) * c * 4;
+    let chunk = (CHUNK_BYTES / row_bytes.max(1)).max(1);
+    let mut r0 = rows.start;
+    while r0 < rows.end {
+        let r1 = (r0 + chunk).min(rows.end);
+        for ch in (0..c).step_by(L) {
+            let n = (c - ch).min(L);
+            // SAFETY (pointers): the weights hold ceil(c / 8) * KH * KW * 8 values and the
+            // bias c values (checked by the caller); group ch / 8 starts inside both. Output
+            // row r0 is row r0 - rows.start of `out`.
+            let g = unsafe {
+                Group {
+                    ip: input.as_ptr().add(ch),
+                    gw: w.data.as_ptr().add(ch * KH * KW),
+                    bp: bias.as_ptr().add(ch),
+                    op: out.as_mut_ptr().add((r0 - rows.start) * s.ow * c + ch),
+                    h: s.h,
+                    w: s.w,
+                    c,
+                    ow: s.ow,
+                    sh: s.sh,
+                    top: s.pad.top,
+                    left: s.pad.left,
+                    ox_lo,
+                    ox_hi,
+                    mask: _mm256_cmpgt_epi32(
+                        _mm256_set1_epi32(n as i32),
+                        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+                    ),
+                    lo: _mm256_set1_ps(lo),
+                    hi: _mm256_set1_ps(hi),
+                }
+            };
+            // SAFETY: forwarded preconditions; FULL only when the group has eight channels.
+            unsafe {
+                if n == L {
+                    group::<KH, KW, SW, P, true>(&g, r0..r1, silu);
+                } else {
+                    group::<KH, KW, SW, P, false>(&g, r0..r1, silu);
+                }
+            }
+        }
+        r0 = r1;
+    }
+}
+
+/// One channel group of [`body`]: its first input value `ip` (pixel (0, 0)), packed weights
+/// `gw`, bias `bp`, its first output value `op` (first row of the chunk), the image and output
+/// geometry, the interior output columns `ox_lo..ox_hi`, the lane mask and clamp bounds.
+#[cfg(target_arch = "x86_64")]
+struct Group {
+    ip: *const f32,
+    gw: *const f32,
+    bp: *const f32,
+    op: *mut f32,
+    h: usize,
+    w: usize,
+    c: usize,
+    ow: usize,
+    sh: usize,
+    top: usize,
+    left: usize,
+    ox_lo: usize,
+    ox_hi: usize,
+    mask: __m256i,
+    lo: __m256,
+    hi: __m256,
+}
+
+/// Output rows `rows` of one channel group: the interior columns of each row in unchecked
+/// blocks of `P`, 4, 2 and 1 pixels, the border columns one pixel at a time, column-checked.
+///
+/// # Safety
+/// The pointers of `g` are valid as [`Group`] describes for the rows `rows` (output row
+/// `rows.start` at `g.op`); lanes outside `g.mask` are not accessed unless `FULL`; the CPU
+/// supports AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline(never)]
+unsafe fn group<const KH: usize, const KW: usize, const SW: usize, const P: usize, const FULL: bool>(
+    g: &Group,
+    rows: Range<usize>,
+    silu: bool,
+) {
+    for (ri, oy) in rows.enumerate() {
+        let iy0 = (oy * g.sh) as isize - g.top as isize;
+        // Kernel rows inside the image: ky0..ky1.
+        let ky0 = (-iy0).clamp(0, KH as isize) as usize;
+        let ky1 = (g.h as isize - iy0).clamp(ky0 as isize, KH as isize) as usize;
+        // SAFETY: row ri of the chunk is inside the output (caller).
+        let orow = unsafe { g.op.add(ri * g.ow * g.c) };
+        let mut ox = 0;
+        // SAFETY: each block covers output pixels ox..ox + PP < ow of this row, reads only
+        // kernel rows ky0..ky1 (inside the image) and, unless checked, only columns inside
+        // the row (interior_x); checked blocks test every column.
+        unsafe {
+            while ox < g.ow {
+                let b = Block {
+                    iy0,
+                    ky0,
+                    ky1,
+                    ix0: (ox * SW) as isize - g.left as isize,
+                    dst: orow.add(ox * g.c),
+                };
+                // Border pixels one at a time with column checks; interior pixels in unchecked
+                // blocks of P, 4, 2 or 1.
+                if ox < g.ox_lo || ox >= g.ox_hi {
+                    block::<KH, KW, SW, 1, FULL, true>(g, &b);
+                    ox += 1;
+                    continue;
+                }
+                let n = g.ox_hi - ox;
+                let step = if n >= P {
+                    block::<KH, KW, SW, P, FULL, false>(g, &b);
+                    P
+                } else if n >= 4 {
+                    block::<KH, KW, SW, 4, FULL, false>(g, &b);
+                    4
+                } else if n >= 2 {
+                    block::<KH, KW, SW, 2, FULL, false>(g, &b);
+                    2
+                } else {
+                    block::<KH, KW, SW, 1, FULL, false>(g, &b);
+                    1
+                };
+                ox += step;
+            }
+            // One call per row and group (the call clobbers the registers).
+            if silu {
+                silu_pixels::<FULL>(orow, g.c, g.ow, g.mask);
+            }
+        }
+    }
+}
+
+/// One block of [`group`]: image row of kernel row 0 `iy0`, valid kernel rows `ky0..ky1`, image
+/// column of the first pixel's tap 0 `ix0`, and the first output pixel `dst`.
+#[cfg(target_arch = "x86_64")]
+struct Block {
+    iy0: isize,
+    ky0: usize,
+    ky1: usize,
+    ix0: isize,
+    dst: *mut f32,
+}
+
+/// `P` adjacent output pixels of one channel group: for each valid kernel row, its `KW` weights
+/// and then each input column `q` of the block loaded once and multiplied into every pixel `j`
+/// whose tap `q - j * SW` it is. Each pixel is the FMA chain from zero over its in-bounds taps in
+/// `(ky, kx)` order, then `+ bias` and the clamp. With `CHECK`, columns outside the image row
+/// are skipped (border blocks); without, all columns are inside.
+///
+/// # Safety
+/// Kernel rows `b.ky0..b.ky1` are inside the image; without `CHECK` the block's
+/// `(P - 1) * SW + KW` columns from `b.ix0` are inside the row; the `P` output pixels from
+/// `b.dst` are valid for writing; lanes as in [`group`]; the CPU supports AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn block<
+    const KH: usize,
+    const KW: usize,
+    const SW: usize,
+    const P: usize,
+    const FULL: bool,
+    const CHECK: bool,
+>(
+    g: &Group,
+    b: &Block,
+) {
+    const { assert!((P - 1) * SW + KW <= 24, "cols! below covers 24 columns") };
+    let mut acc = [_mm256_setzero_ps(); P];
+    for ky in 0..KH {
+        if ky < b.ky0 || ky >= b.ky1 {
+            continue;
+        }
+        let mut wr = [_mm256_setzero_ps(); KW];
+        for (kx, x) in wr.iter_mut().enumerate() {
+            // SAFETY: tap ky * KW + kx of the group is inside the packed weights.
+            *x = unsafe { _mm256_loadu_ps(g.gw.add((ky * KW + kx) * L)) };
+        }
+        let iy = (b.iy0 + ky as isize) as usize;
+        // Pixel (iy, b.ix0): may lie left of the row (only read after the column check).
+        let rp = g.ip.wrapping_offset((iy * g.w) as isize * g.c as isize + b.ix0 * g.c as isize);
+        let cl = Col { rp, ix0: b.ix0, w: g.w, c: g.c, mask: g.mask };
+        // One call per column (fully unrolled: LLVM would not unroll a loop of this size, and
+        // then kept the weights on the stack); columns past the block's are no-ops.
+        macro_rules! cols {
+            ($($q:literal)*) => {
+                // SAFETY: forwarded to the caller (row iy inside the image, columns checked or
+                // interior).
+                unsafe { $( col::<KW, SW, P, FULL, CHECK, $q>(&mut acc, &wr, &cl); )* }
+            };
+        }
+        cols!(0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23);
+    }
+    // SAFETY: the bias has the group's lanes; the P output pixels are valid (caller).
+    unsafe {
+        let bv = ld::<FULL>(g.mask, g.bp);
+        for (j, a) in acc.iter().enumerate() {
+            finish::<FULL>(b.dst.add(j * g.c), g.mask, *a, bv, g.lo, g.hi);
+        }
+    }
+}
+
+/// One image row of a [`block`]'s kernel row: pixel `(iy, ix0)` at `rp` (may lie outside the
+/// row, never read then), the row width `w`, the pixel stride `c` and the lane mask.
+#[cfg(target_arch = "x86_64")]
+struct Col {
+    rp: *const f32,
+    ix0: isize,
+    w: usize,
+    c: usize,
+    mask: __m256i,
+}
+
+/// Column `Q` of a [`block`]'s kernel row (no-op past the block's `(P - 1) * SW + KW` columns,
+/// or with `CHECK` outside the image row): loaded once and multiplied into every pixel `j` whose
+/// tap `Q - j * SW` it is, which keeps each pixel's taps in `kx` order.
+///
+/// # Safety
+/// Without `CHECK` column `Q` is inside the row; the row is inside the image; lanes as in
+/// [`group`]; the CPU supports AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn col<
+    const KW: usize,
+    const SW: usize,
+    const P: usize,
+    const FULL: bool,
+    const CHECK: bool,
+    const Q: usize,
+>(
+    acc: &mut [__m256; P],
+    wr: &[__m256; KW],
+    cl: &Col,
+) {
+    if Q >= (P - 1) * SW + KW {
+        return;
+    }
+    if CHECK {
+        let ix = cl.ix0 + Q as isize;
+        if ix < 0 || ix >= cl.w as isize {
+            return;
+        }
+    }
+    // SAFETY: column ix0 + Q of the row is inside the image (checked, or interior: caller).
+    let x = unsafe { ld::<FULL>(cl.mask, cl.rp.wrapping_add(Q * cl.c)) };
+    for (j, a) in acc.iter_mut().enumerate() {
+        if Q >= j * SW && Q - j * SW < KW {
+            *a = _mm256_fmadd_ps(x, wr[Q - j * SW], *a);
+        }
+    }
+}
+
+/// Any other kernel size or stride: one pixel at a time, weights read from memory per tap, the
+/// same chain (from zero over the in-bounds taps in `(ky, kx)` order, then `+ bias`).
+///
+/// # Safety
+/// See [`super::DwFn`]; the CPU supports AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)] // the DwFn signature
+unsafe fn generic(
+    s: &DwShape,
+    input: &[f32],
+    w: &PackedDw,
+    bias: &[f32],
+    act: Activation,
+    silu: bool,
+    out: &mut [f32],
+    rows: Range<usize>,
+) {
+    let (c, kh, kw) = (s.c, s.kh, s.kw);
     let (lo, hi) = act.bounds();
     let (lo, hi) = (_mm256_set1_ps(lo), _mm256_set1_ps(hi));
     let (ip, wp, bp, op) = (input.as_ptr(), w.data.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
     for (ri, oy) in rows.enumerate() {
         let iy0 = (oy * s.sh) as isize - s.pad.top as isize;
-        // Kernel rows inside the image: ky0..ky1.
         let ky0 = (-iy0).clamp(0, kh as isize) as usize;
         let ky1 = (s.h as isize - iy0).clamp(ky0 as isize, kh as isize) as usize;
         for ch in (0..c).step_by(L) {
@@ -156,46 +426,15 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const FULL: bo
                 _mm256_set1_epi32((c - ch).min(L) as i32),
                 _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
             );
-            // SAFETY (whole group): weights hold ceil(c / 8) * taps * 8 values (checked by the
-            // caller); bias has c values and the mask limits lanes to ch..c; input rows are
-            // read only for ky in ky0..ky1 (inside the image) and input columns only for ox in
-            // the interior range (all taps inside by construction of interior_x) or after a
-            // per-tap check; outputs are pixels of the requested rows, lanes limited by mask.
+            // SAFETY: weights hold ceil(c / 8) * kh * kw * 8 values and bias c values (checked
+            // by the caller), the mask limits lanes to ch..c; input rows are read only for ky in
+            // ky0..ky1 and columns after a per-tap check; outputs are pixels of the requested
+            // rows. Masked accesses only: this path is rare (not in the models).
             unsafe {
-                let gw = wp.add(ch * taps);
-                let mut wv = [_mm256_setzero_ps(); MAX_TAPS];
-                if fixed {
-                    for (t, x) in wv.iter_mut().enumerate().take(taps) {
-                        *x = _mm256_loadu_ps(gw.add(t * L));
-                    }
-                }
-                let bv = ld::<FULL>(mask, bp.add(ch));
-                let mut ox = 0;
-                while ox < s.ow {
-                    let ix0 = (ox * sw) as isize - s.pad.left as isize;
-                    if fixed && ox >= ox_lo && ox + PX <= ox_hi {
-                        let mut acc = [_mm256_setzero_ps(); PX];
-                        for ky in 0..KH {
-                            if ky < ky0 || ky >= ky1 {
-                                continue;
-                            }
-                            let rp = ip.add((((iy0 + ky as isize) as usize) * s.w + ix0 as usize) * c + ch);
-                            let mut xs = [_mm256_setzero_ps(); MAX_COLS];
-                            for (q, x) in xs.iter_mut().enumerate().take((PX - 1) * SW + KW) {
-                                *x = ld::<FULL>(mask, rp.add(q * c));
-                            }
-                            for kx in 0..KW {
-                                for (j, a) in acc.iter_mut().enumerate() {
-                                    *a = _mm256_fmadd_ps(xs[j * SW + kx], wv[ky * KW + kx], *a);
-                                }
-                            }
-                        }
-                        for (j, a) in acc.iter().enumerate() {
-                            finish::<FULL>(op.add((ri * s.ow + ox + j) * c + ch), mask, *a, bv, lo, hi);
-                        }
-                        ox += PX;
-                        continue;
-                    }
+                let gw = wp.add(ch * kh * kw);
+                let bv = ld::<false>(mask, bp.add(ch));
+                for ox in 0..s.ow {
+                    let ix0 = (ox * s.sw) as isize - s.pad.left as isize;
                     let mut acc = _mm256_setzero_ps();
                     for ky in ky0..ky1 {
                         let iy = (iy0 + ky as isize) as usize;
@@ -204,18 +443,15 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const FULL: bo
                             if ix < 0 || ix >= s.w as isize {
                                 continue;
                             }
-                            let x = ld::<FULL>(mask, ip.add((iy * s.w + ix as usize) * c + ch));
-                            let t = ky * kw + kx;
-                            let wt = if fixed { wv[t] } else { _mm256_loadu_ps(gw.add(t * L)) };
+                            let x = ld::<false>(mask, ip.add((iy * s.w + ix as usize) * c + ch));
+                            let wt = _mm256_loadu_ps(gw.add((ky * kw + kx) * L));
                             acc = _mm256_fmadd_ps(x, wt, acc);
                         }
                     }
-                    finish::<FULL>(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi);
-                    ox += 1;
+                    finish::<false>(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi);
                 }
-                // One call per row and group (the call clobbers the weight registers).
                 if silu {
-                    silu_pixels::<FULL>(op.add(ri * s.ow * c + ch), c, s.ow, mask);
+                    silu_pixels::<false>(op.add(ri * s.ow * c + ch), c, s.ow, mask);
                 }
             }
         }
@@ -224,7 +460,22 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const FULL: bo
 
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)] // the DwFn signature
-unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const FULL: bool>(
+unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize>(
+    _: &DwShape,
+    _: &[f32],
+    _: &PackedDw,
+    _: &[f32],
+    _: Activation,
+    _: bool,
+    _: &mut [f32],
+    _: Range<usize>,
+) {
+    unreachable!("AVX2 is never detected off x86-64")
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)] // the DwFn signature
+unsafe fn generic(
     _: &DwShape,
     _: &[f32],
     _: &PackedDw,
