@@ -144,8 +144,11 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize
     let mut r0 = rows.start;
     while r0 < rows.end {
         let r1 = (r0 + chunk).min(rows.end);
-        for ch in (0..c).step_by(L) {
+        let mut ch = 0;
+        while ch < c {
             let n = (c - ch).min(L);
+            // Two full groups per pass when there are: both halves of each 64-byte line.
+            let ng = if ch + 2 * L <= c { 2 } else { 1 };
             // SAFETY (pointers): the weights hold ceil(c / 8) * KH * KW * 8 values and the
             // bias c values (checked by the caller); group ch / 8 starts inside both. Output
             // row r0 is row r0 - rows.start of `out`.
@@ -170,9 +173,10 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize
                     ),
                     lo: _mm256_set1_ps(lo),
                     hi: _mm256_set1_ps(hi),
+                    ng,
                 }
             };
-            // SAFETY: forwarded preconditions; FULL only when the group has eight channels.
+            // SAFETY: forwarded preconditions; FULL only when the groups have eight channels.
             unsafe {
                 if n == L {
                     group::<KH, KW, SW, P, true>(&g, r0..r1, silu);
@@ -180,6 +184,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize
                     group::<KH, KW, SW, P, false>(&g, r0..r1, silu);
                 }
             }
+            ch += ng * L;
         }
         r0 = r1;
     }
@@ -206,6 +211,9 @@ struct Group {
     mask: __m256i,
     lo: __m256,
     hi: __m256,
+    /// Groups walked together (1 or 2, the second `L` channels after the first): each block
+    /// position computes both, so the second finds the input lines in L1.
+    ng: usize,
 }
 
 /// Output rows `rows` of one channel group: the interior columns of each row in unchecked
@@ -246,31 +254,43 @@ unsafe fn group<const KH: usize, const KW: usize, const SW: usize, const P: usiz
                 // Border pixels one at a time with column checks; interior pixels in unchecked
                 // blocks of P, 4, 2 or 1.
                 if ox < g.ox_lo || ox >= g.ox_hi {
-                    block::<KH, KW, SW, 1, FULL, true>(g, &b);
+                    pair(g, |gi| block::<KH, KW, SW, 1, FULL, true>(g, &b, gi));
                     ox += 1;
                     continue;
                 }
                 let n = g.ox_hi - ox;
                 let step = if n >= P {
-                    block::<KH, KW, SW, P, FULL, false>(g, &b);
+                    pair(g, |gi| block::<KH, KW, SW, P, FULL, false>(g, &b, gi));
                     P
                 } else if n >= 4 {
-                    block::<KH, KW, SW, 4, FULL, false>(g, &b);
+                    pair(g, |gi| block::<KH, KW, SW, 4, FULL, false>(g, &b, gi));
                     4
                 } else if n >= 2 {
-                    block::<KH, KW, SW, 2, FULL, false>(g, &b);
+                    pair(g, |gi| block::<KH, KW, SW, 2, FULL, false>(g, &b, gi));
                     2
                 } else {
-                    block::<KH, KW, SW, 1, FULL, false>(g, &b);
+                    pair(g, |gi| block::<KH, KW, SW, 1, FULL, false>(g, &b, gi));
                     1
                 };
                 ox += step;
             }
             // One call per row and group (the call clobbers the registers).
             if silu {
-                silu_pixels::<FULL>(orow, g.c, g.ow, g.mask);
+                for gi in 0..g.ng {
+                    silu_pixels::<FULL>(orow.add(gi * L), g.c, g.ow, g.mask);
+                }
             }
         }
+    }
+}
+
+/// Runs `f(gi)` for each group `gi` of the pass (`g.ng` of them).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn pair(g: &Group, mut f: impl FnMut(usize)) {
+    f(0);
+    if g.ng == 2 {
+        f(1);
     }
 }
 
@@ -308,7 +328,15 @@ unsafe fn block<
 >(
     g: &Group,
     b: &Block,
+    gi: usize,
 ) {
+    // Group gi of the pass: its channels, weights, bias and outputs gi * L further on.
+    let (ip, gw, bp, dst) = (
+        g.ip.wrapping_add(gi * L),
+        g.gw.wrapping_add(gi * KH * KW * L),
+        g.bp.wrapping_add(gi * L),
+        b.dst.wrapping_add(gi * L),
+    );
     const { assert!((P - 1) * SW + KW <= 24, "cols! below covers 24 columns") };
     let mut acc = [_mm256_setzero_ps(); P];
     for ky in 0..KH {
@@ -318,11 +346,11 @@ unsafe fn block<
         let mut wr = [_mm256_setzero_ps(); KW];
         for (kx, x) in wr.iter_mut().enumerate() {
             // SAFETY: tap ky * KW + kx of the group is inside the packed weights.
-            *x = unsafe { _mm256_loadu_ps(g.gw.add((ky * KW + kx) * L)) };
+            *x = unsafe { _mm256_loadu_ps(gw.add((ky * KW + kx) * L)) };
         }
         let iy = (b.iy0 + ky as isize) as usize;
         // Pixel (iy, b.ix0): may lie left of the row (only read after the column check).
-        let rp = g.ip.wrapping_offset((iy * g.w) as isize * g.c as isize + b.ix0 * g.c as isize);
+        let rp = ip.wrapping_offset((iy * g.w) as isize * g.c as isize + b.ix0 * g.c as isize);
         let cl = Col { rp, ix0: b.ix0, w: g.w, c: g.c, mask: g.mask };
         // One call per column (fully unrolled: LLVM would not unroll a loop of this size, and
         // then kept the weights on the stack); columns past the block's are no-ops.
@@ -337,9 +365,9 @@ unsafe fn block<
     }
     // SAFETY: the bias has the group's lanes; the P output pixels are valid (caller).
     unsafe {
-        let bv = ld::<FULL>(g.mask, g.bp);
+        let bv = ld::<FULL>(g.mask, bp);
         for (j, a) in acc.iter().enumerate() {
-            finish::<FULL>(b.dst.add(j * g.c), g.mask, *a, bv, g.lo, g.hi);
+            finish::<FULL>(dst.add(j * g.c), g.mask, *a, bv, g.lo, g.hi);
         }
     }
 }
