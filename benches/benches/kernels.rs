@@ -80,7 +80,9 @@ fn bench_gemm(c: &mut Criterion) {
     g.finish();
 }
 
-/// MobileNetV2 depthwise layers `(input h = w, channels, kernel, stride)`, plus one 5x5.
+/// MobileNetV2 depthwise layers `(input h = w, channels, kernel, stride)`, plus one 5x5, two
+/// square stand-ins for the few-row bands of the fused blocks (data in L2) and a MobileViT-XS
+/// 3x3 layer.
 const DW_SHAPES: &[(usize, usize, usize, usize)] = &[
     (112, 32, 3, 1),
     (112, 96, 3, 2),
@@ -93,6 +95,9 @@ const DW_SHAPES: &[(usize, usize, usize, usize)] = &[
     (14, 576, 3, 2),
     (7, 960, 3, 1),
     (28, 120, 5, 1),
+    (12, 144, 3, 1),
+    (8, 576, 3, 1),
+    (32, 96, 3, 1),
 ];
 
 /// The depthwise shape PyTorch's MobileNetV2 uses (`k / 2` padding on every side).

@@ -173,6 +173,7 @@ proptest! {
     #[test]
     fn dwconv_variants_match_reference(c in case()) {
         let ran = check(&c).map_err(TestCaseError::fail)?;
+        check_avx2_fma_chain(&c).map_err(TestCaseError::fail)?;
         let want: Vec<&str> = VARIANTS.iter().filter(|v| v.is_supported()).map(|v| v.name).collect();
         prop_assert_eq!(ran, want);
     }
@@ -219,6 +220,87 @@ fn dwconv_mobilenet_like_shapes() {
         let s = shape(h, h, c, k, stride, pad);
         let c = Case { s, rows: (s.oh / 3, s.oh), act: Activation::Relu6, silu: false, seed: h as u64 };
         check(&c).unwrap();
+        check_avx2_fma_chain(&c).unwrap();
         check(&Case { act: Activation::None, silu: true, ..c }).unwrap();
+    }
+}
+
+/// The AVX2 variant's documented chain, in scalar f32: from zero, `acc = fma(x, w, acc)` over
+/// the in-bounds taps in `(ky, kx)` order, then `act(acc + bias)`; the variant must give these
+/// bits exactly (no SiLU), whichever block, border or channel-pair path computes a pixel.
+fn check_avx2_fma_chain(c: &Case) -> Result<(), String> {
+    let Some(v) = VARIANTS.iter().find(|v| v.name == "f32_dwconv_c8_avx2") else { return Ok(()) };
+    let s = &c.s;
+    let mut rng = Rng::new(c.seed);
+    let input = rng.values(s.h * s.w * s.c);
+    let wt = rng.values(s.c * s.kh * s.kw);
+    let bias = rng.values(s.c);
+    let Some(pw) = PackedDw::pack_variant(v, s.c, s.kh, s.kw, &wt) else { return Ok(()) };
+    let rows = c.rows.0..c.rows.1;
+    let mut got = vec![f32::NAN; rows.len() * s.ow * s.c];
+    dwconv_silu(s, &input, &pw, &bias, c.act, false, &mut got, rows.clone());
+    for (ri, oy) in rows.enumerate() {
+        for ox in 0..s.ow {
+            for ch in 0..s.c {
+                let mut acc = 0.0f32;
+                for ky in 0..s.kh {
+                    for kx in 0..s.kw {
+                        let iy = (oy * s.sh + ky) as isize - s.pad.top as isize;
+                        let ix = (ox * s.sw + kx) as isize - s.pad.left as isize;
+                        if iy >= 0 && ix >= 0 && (iy as usize) < s.h && (ix as usize) < s.w {
+                            let x = input[(iy as usize * s.w + ix as usize) * s.c + ch];
+                            acc = x.mul_add(wt[(ch * s.kh + ky) * s.kw + kx], acc);
+                        }
+                    }
+                }
+                let want = c.act.apply(acc + bias[ch]);
+                let g = got[(ri * s.ow + ox) * s.c + ch];
+                if g.to_bits() != want.to_bits() {
+                    return Err(format!("avx2 (oy {oy}, ox {ox}, ch {ch}): got {g} want {want} in {c:?}"));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn dwconv_width_sweep() {
+    // Every width 1..=20 (interior runs of every length: 8-, 4-, 2- and 1-pixel blocks and the
+    // border pixels), channel counts with and without a partial group and with an odd number
+    // of full groups (channel pairs plus a single group), both strides, 3x3 and 5x5, PyTorch and
+    // TF padding, SiLU.
+    let mut seed = 1;
+    for w in 1..=20 {
+        for c in [8, 12, 16, 24, 33, 40] {
+            for (k, stride) in [(3, 1), (3, 2), (5, 1), (5, 2)] {
+                for tf in [false, true] {
+                    let pad = if tf {
+                        let p = |n: usize| (((n - 1) / stride * stride + k).saturating_sub(n)).min(k - 1);
+                        Pad4 {
+                            top: p(5) / 2,
+                            bottom: p(5) - p(5) / 2,
+                            left: p(w) / 2,
+                            right: p(w) - p(w) / 2,
+                        }
+                    } else {
+                        Pad4::same(k / 2)
+                    };
+                    let (Some(oh), Some(ow)) = (
+                        conv_out_len(5, k, stride, pad.top, pad.bottom),
+                        conv_out_len(w, k, stride, pad.left, pad.right),
+                    ) else {
+                        continue;
+                    };
+                    let s = DwShape { h: 5, w, c, kh: k, kw: k, sh: stride, sw: stride, pad, oh, ow };
+                    seed += 1;
+                    let silu = seed % 3 == 0;
+                    let act = if seed % 2 == 0 { Activation::Relu6 } else { Activation::None };
+                    let case = Case { s, rows: (0, oh), act, silu, seed };
+                    check(&case).unwrap();
+                    check_avx2_fma_chain(&case).unwrap();
+                }
+            }
+        }
     }
 }
