@@ -225,8 +225,8 @@ fn dwconv_mobilenet_like_shapes() {
     }
 }
 
-/// The AVX2 variant's documented chain, in scalar f32: from zero, `acc = fma(x, w, acc)` over
-/// the in-bounds taps in `(ky, kx)` order, then `act(acc + bias)`; the variant must give these
+/// The AVX2 variant's documented chain, in scalar f32: from the bias, `acc = fma(x, w, acc)`
+/// over the in-bounds taps in `(ky, kx)` order, then `act(acc)`; the variant must give these
 /// bits exactly (no SiLU), whichever block, border or channel-pair path computes a pixel.
 fn check_avx2_fma_chain(c: &Case) -> Result<(), String> {
     let Some(v) = VARIANTS.iter().find(|v| v.name == "f32_dwconv_c8_avx2") else { return Ok(()) };
@@ -242,7 +242,7 @@ fn check_avx2_fma_chain(c: &Case) -> Result<(), String> {
     for (ri, oy) in rows.enumerate() {
         for ox in 0..s.ow {
             for ch in 0..s.c {
-                let mut acc = 0.0f32;
+                let mut acc = bias[ch];
                 for ky in 0..s.kh {
                     for kx in 0..s.kw {
                         let iy = (oy * s.sh + ky) as isize - s.pad.top as isize;
@@ -253,7 +253,7 @@ fn check_avx2_fma_chain(c: &Case) -> Result<(), String> {
                         }
                     }
                 }
-                let want = c.act.apply(acc + bias[ch]);
+                let want = c.act.apply(acc);
                 let g = got[(ri * s.ow + ox) * s.c + ch];
                 if g.to_bits() != want.to_bits() {
                     return Err(format!("avx2 (oy {oy}, ox {ox}, ch {ch}): got {g} want {want} in {c:?}"));

@@ -19,9 +19,14 @@ const L: usize = 8;
 
 /// `f32_dwconv_c8_avx2`.
 ///
-/// Indicative (AMD EPYC Zen 3, family 25 model 1, min of 30 runs, shared 2-core VM, ReLU6,
-/// padding k/2): see the commit messages of `ops/src/f32/dwconv/avx2.rs` for the figures per
-/// shape.
+/// Indicative (AMD EPYC Zen 3, family 25 model 1, min of 300 short runs on a shared 2-core VM,
+/// ReLU6, padding k/2, 64-byte-aligned data; us, before this design -> after): 112x112x32 s1
+/// 181 -> 133, 112x112x96 s2 210 -> 174, 56x56x144 s1 201 -> 157, s2 70 -> 62, 28x28x192 s1
+/// 76 -> 55, s2 28 -> 23, 14x14x576 s1 69 -> 45, 7x7x960 s1 45 -> 22, 12x12x144 s1 12.5 -> 6.5,
+/// 8x8x576 s1 27 -> 15.6 (band-sized shapes, in L2: 1.7-2x). What mattered: walking two channel
+/// groups per pass (whole 64-byte lines while in L1), streamed column blocks without the
+/// per-tap border path, and full unrolling of the column loop (LLVM kept the weights on the
+/// stack otherwise). Prefetching the next rows and four groups per pass did not help.
 pub(super) const VARIANT: DwVariant = DwVariant { name: "f32_dwconv_c8_avx2", isa: Isa::Avx2, lanes: L, run };
 
 /// # Safety
@@ -72,8 +77,8 @@ unsafe fn ld<const FULL: bool>(mask: __m256i, p: *const f32) -> __m256 {
     unsafe { crate::f32::ymm::load::<FULL>(p, mask) }
 }
 
-/// `min(hi, max(lo, acc + bias))` stored at `p`: all eight lanes when `FULL`, else the lanes
-/// of `mask`.
+/// `min(hi, max(lo, acc))` stored at `p` (`acc` already holds the bias): all eight lanes when
+/// `FULL`, else the lanes of `mask`.
 ///
 /// # Safety
 /// `p` is valid for writing eight values when `FULL`, else the lanes set in `mask`; the CPU
@@ -81,16 +86,9 @@ unsafe fn ld<const FULL: bool>(mask: __m256i, p: *const f32) -> __m256 {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn finish<const FULL: bool>(
-    p: *mut f32,
-    mask: __m256i,
-    acc: __m256,
-    bias: __m256,
-    lo: __m256,
-    hi: __m256,
-) {
+unsafe fn finish<const FULL: bool>(p: *mut f32, mask: __m256i, acc: __m256, lo: __m256, hi: __m256) {
     // max(lo, y) / min(hi, y) return y when y is NaN, as Activation::apply does.
-    let y = _mm256_min_ps(hi, _mm256_max_ps(lo, _mm256_add_ps(acc, bias)));
+    let y = _mm256_min_ps(hi, _mm256_max_ps(lo, acc));
     // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
     unsafe { crate::f32::ymm::store::<FULL>(p, mask, y) }
 }
@@ -307,8 +305,8 @@ struct Block {
 
 /// `P` adjacent output pixels of one channel group: for each valid kernel row, its `KW` weights
 /// and then each input column `q` of the block loaded once and multiplied into every pixel `j`
-/// whose tap `q - j * SW` it is. Each pixel is the FMA chain from zero over its in-bounds taps in
-/// `(ky, kx)` order, then `+ bias` and the clamp. With `CHECK`, columns outside the image row
+/// whose tap `q - j * SW` it is. Each pixel is the FMA chain from the bias over its in-bounds
+/// taps in `(ky, kx)` order, then the clamp. With `CHECK`, columns outside the image row
 /// are skipped (border blocks); without, all columns are inside.
 ///
 /// # Safety
@@ -338,7 +336,8 @@ unsafe fn block<
         b.dst.wrapping_add(gi * L),
     );
     const { assert!((P - 1) * SW + KW <= 24, "cols! below covers 24 columns") };
-    let mut acc = [_mm256_setzero_ps(); P];
+    // SAFETY: the bias has the group's lanes (caller).
+    let mut acc = [unsafe { ld::<FULL>(g.mask, bp) }; P];
     for ky in 0..KH {
         if ky < b.ky0 || ky >= b.ky1 {
             continue;
@@ -363,11 +362,10 @@ unsafe fn block<
         }
         cols!(0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23);
     }
-    // SAFETY: the bias has the group's lanes; the P output pixels are valid (caller).
+    // SAFETY: the P output pixels are valid (caller).
     unsafe {
-        let bv = ld::<FULL>(g.mask, bp);
         for (j, a) in acc.iter().enumerate() {
-            finish::<FULL>(dst.add(j * g.c), g.mask, *a, bv, g.lo, g.hi);
+            finish::<FULL>(dst.add(j * g.c), g.mask, *a, g.lo, g.hi);
         }
     }
 }
@@ -424,7 +422,7 @@ unsafe fn col<
 }
 
 /// Any other kernel size or stride: one pixel at a time, weights read from memory per tap, the
-/// same chain (from zero over the in-bounds taps in `(ky, kx)` order, then `+ bias`).
+/// same chain (from the bias over the in-bounds taps in `(ky, kx)` order).
 ///
 /// # Safety
 /// See [`super::DwFn`]; the CPU supports AVX2 and FMA.
@@ -463,7 +461,7 @@ unsafe fn generic(
                 let bv = ld::<false>(mask, bp.add(ch));
                 for ox in 0..s.ow {
                     let ix0 = (ox * s.sw) as isize - s.pad.left as isize;
-                    let mut acc = _mm256_setzero_ps();
+                    let mut acc = bv;
                     for ky in ky0..ky1 {
                         let iy = (iy0 + ky as isize) as usize;
                         for kx in 0..kw {
@@ -476,7 +474,7 @@ unsafe fn generic(
                             acc = _mm256_fmadd_ps(x, wt, acc);
                         }
                     }
-                    finish::<false>(op.add((ri * s.ow + ox) * c + ch), mask, acc, bv, lo, hi);
+                    finish::<false>(op.add((ri * s.ow + ox) * c + ch), mask, acc, lo, hi);
                 }
                 if silu {
                     silu_pixels::<false>(op.add(ri * s.ow * c + ch), c, s.ow, mask);

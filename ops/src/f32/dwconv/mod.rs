@@ -10,8 +10,9 @@
 //!
 //! # Determinism
 //! Every output element is `act((sum over in-bounds taps in (ky, kx) order) + bias)` (then SiLU
-//! with [`dwconv_silu`]); the AVX-512 variant starts its FMA chain from the bias instead
-//! (`act(bias + taps in (ky, kx) order)`, one add fewer per output). Each variant does the same
+//! with [`dwconv_silu`]); the AVX-512 and AVX2 variants start their FMA chains from the bias
+//! instead (`act(bias + taps in (ky, kx) order)`, one add fewer per output), so they match the
+//! unfused reference within its rounding bound, not bit for bit. Each variant does the same
 //! operations whether the pixel is on the border or inside, so any split of the output rows
 //! gives bit-identical results.
 
