@@ -100,8 +100,44 @@ pub struct FusedIr {
     pub per_segment: usize,
 }
 
-/// Bytes of expanded rows a band aims for (the 2 MB L2 also holds the two weight matrices).
-const FUSED_BAND_BYTES: usize = 384 * 1024;
+/// Most bytes of expanded rows a band aims for (tuned on a 2 MB L2, which also holds the two
+/// weight matrices).
+const FUSED_BAND_MAX: usize = 384 * 1024;
+
+/// Bytes of expanded rows a band aims for on this machine: 3/8 of the per-core L2, at most
+/// [`FUSED_BAND_MAX`]. AMD EPYC Zen 3 (512 KiB L2), MobileNetV2 224 f32 1 thread, seven
+/// alternating rounds of 150-200 runs on a shared machine: 384 KiB bands 7.77-8.26 ms median
+/// (mean 7.96), 192 KiB 7.50-8.01 (mean 7.72), 96 KiB 7.86-8.13: about 3%, near the noise.
+/// Machines with 1 MiB or more keep 384 KiB.
+fn fused_band_bytes() -> usize {
+    static BYTES: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *BYTES
+        .get_or_init(|| l2_bytes().map_or(FUSED_BAND_MAX, |l2| (l2 / 8 * 3).clamp(64 * 1024, FUSED_BAND_MAX)))
+}
+
+/// The level-2 cache of CPU 0 as Linux reports it (`/sys/devices/system/cpu/cpu0/cache`), or
+/// `None` where it cannot be read (another OS, a sandbox): the caller falls back to a default.
+fn l2_bytes() -> Option<usize> {
+    let dir = std::path::Path::new("/sys/devices/system/cpu/cpu0/cache");
+    for entry in std::fs::read_dir(dir).ok()?.flatten() {
+        let read = |f: &str| std::fs::read_to_string(entry.path().join(f)).ok();
+        if read("level")?.trim() != "2" || read("type").is_some_and(|t| t.trim() == "Instruction") {
+            continue;
+        }
+        return parse_cache_size(read("size")?.trim());
+    }
+    None
+}
+
+/// `"512K"`, `"2048K"`, `"2M"` or a plain byte count to bytes.
+fn parse_cache_size(s: &str) -> Option<usize> {
+    let (num, mult) = match s.as_bytes().last()? {
+        b'K' | b'k' => (&s[..s.len() - 1], 1024),
+        b'M' | b'm' => (&s[..s.len() - 1], 1024 * 1024),
+        _ => (s, 1),
+    };
+    num.parse::<usize>().ok()?.checked_mul(mult).filter(|&b| b > 0)
+}
 
 /// One step of a plan.
 #[derive(Clone, Debug)]
@@ -512,7 +548,7 @@ impl Plan {
             match dw_shape {
                 Some(d) if threads <= 1 || rows >= 7 * threads => {
                     let segments = if segments > 0 { segments } else { threads.max(1) };
-                    let band_in = FUSED_BAND_BYTES / (4 * d.w * d.c * d.sh).max(1);
+                    let band_in = fused_band_bytes() / (4 * d.w * d.c * d.sh).max(1);
                     let band = band_in.clamp(1, d.oh);
                     let e_rows = (band - 1) * d.sh + d.kh;
                     let per_segment = (e_rows * d.w * d.c + band * d.ow * d.c).div_ceil(ALIGN) * ALIGN;
@@ -613,4 +649,26 @@ pub fn fusion_candidates(graph: &Graph) -> Vec<usize> {
                 && nb.output != graph.output
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cache_sizes_parse_as_linux_writes_them() {
+        assert_eq!(parse_cache_size("512K"), Some(512 * 1024));
+        assert_eq!(parse_cache_size("2048K"), Some(2 * 1024 * 1024));
+        assert_eq!(parse_cache_size("2M"), Some(2 * 1024 * 1024));
+        assert_eq!(parse_cache_size("65536"), Some(65536));
+        for bad in ["", "K", "0K", "-1K", "12Q", "99999999999999999999M"] {
+            assert_eq!(parse_cache_size(bad), None, "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn band_bytes_stay_in_range() {
+        let b = fused_band_bytes();
+        assert!((64 * 1024..=FUSED_BAND_MAX).contains(&b), "{b}");
+    }
 }
