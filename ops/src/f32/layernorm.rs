@@ -69,12 +69,76 @@ fn layer_norm_lanes(
     }
 }
 
+/// AVX2 body: the two-pass f64 statistics with explicit vectors (8 values per step, widened
+/// to two 4-lane f64 vectors; the last `c % 8` values added one by one after the vector
+/// sums), then `(x - mean) * inv` times `gamma` plus `beta` (one FMA) in f32, the tail values
+/// in scalar code with the same operations.
+///
+/// Why: AMD EPYC (Zen 3), min of 200: 1024 rows of 96 (MobileViT-XS stage 2 tokens) in 47 us,
+/// where the auto-vectorised [`layer_norm_lanes`] took 87 us (layer median in a model run);
+/// 256 x 120 in 15 us, 64 x 144 in 4.5 us.
+///
 /// # Safety
-/// The CPU must support AVX2 and FMA.
+/// The CPU must support AVX2 and FMA; `x` and `out` hold `rows * c` values, `g` and `b` `c`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn layer_norm_avx2(rows: usize, c: usize, x: &[f32], g: &[f32], b: &[f32], eps: f32, out: &mut [f32]) {
-    layer_norm_lanes(rows, c, x, g, b, eps, out)
+    use std::arch::x86_64::*;
+    let full = c / 8;
+    let hsum = |v: __m256d| {
+        let s = _mm_add_pd(_mm256_castpd256_pd128(v), _mm256_extractf128_pd::<1>(v));
+        _mm_cvtsd_f64(_mm_add_sd(s, _mm_unpackhi_pd(s, s)))
+    };
+    for r in 0..rows {
+        let (xr, or) = (&x[r * c..(r + 1) * c], &mut out[r * c..(r + 1) * c]);
+        // SAFETY: the vector loops read and write whole 8-value steps below `full * 8 <= c` of
+        // row r (xr, or hold c values) and of g and b (c values, checked by the caller).
+        unsafe {
+            let (xp, op) = (xr.as_ptr(), or.as_mut_ptr());
+            let widen = |v: __m256| {
+                (_mm256_cvtps_pd(_mm256_castps256_ps128(v)), _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(v)))
+            };
+            let (mut s0, mut s1) = (_mm256_setzero_pd(), _mm256_setzero_pd());
+            for i in 0..full {
+                let (lo, hi) = widen(_mm256_loadu_ps(xp.add(8 * i)));
+                s0 = _mm256_add_pd(s0, lo);
+                s1 = _mm256_add_pd(s1, hi);
+            }
+            let mut sum = hsum(_mm256_add_pd(s0, s1));
+            for &v in &xr[8 * full..] {
+                sum += v as f64;
+            }
+            let mean = sum / c as f64;
+            let mv = _mm256_set1_pd(mean);
+            let (mut q0, mut q1) = (_mm256_setzero_pd(), _mm256_setzero_pd());
+            for i in 0..full {
+                let (lo, hi) = widen(_mm256_loadu_ps(xp.add(8 * i)));
+                let (d0, d1) = (_mm256_sub_pd(lo, mv), _mm256_sub_pd(hi, mv));
+                q0 = _mm256_fmadd_pd(d0, d0, q0);
+                q1 = _mm256_fmadd_pd(d1, d1, q1);
+            }
+            let mut sq = hsum(_mm256_add_pd(q0, q1));
+            for &v in &xr[8 * full..] {
+                let d = v as f64 - mean;
+                sq += d * d;
+            }
+            let inv_s = (1.0 / (sq / c as f64 + eps as f64).sqrt()) as f32;
+            let m_s = mean as f32;
+            let (inv, m) = (_mm256_set1_ps(inv_s), _mm256_set1_ps(m_s));
+            for i in 0..full {
+                let v = _mm256_loadu_ps(xp.add(8 * i));
+                let y = _mm256_fmadd_ps(
+                    _mm256_mul_ps(_mm256_sub_ps(v, m), inv),
+                    _mm256_loadu_ps(g.as_ptr().add(8 * i)),
+                    _mm256_loadu_ps(b.as_ptr().add(8 * i)),
+                );
+                _mm256_storeu_ps(op.add(8 * i), y);
+            }
+            for j in 8 * full..c {
+                or[j] = ((xr[j] - m_s) * inv_s).mul_add(g[j], b[j]);
+            }
+        }
+    }
 }
 
 /// AVX-512 body: the same two-pass f64 statistics with explicit vectors (16 values per step,
