@@ -42,6 +42,31 @@ pub fn f32_fma_gmacs(isa: Isa) -> Option<f64> {
     Some((CHAINS * TRIPS * lanes) as f64 / best / 1e9)
 }
 
+/// int8 multiply-accumulates per second (10^9) that one thread sustains with the instruction
+/// pair of the AVX2 int8 kernels: `vpmaddwd` (16 int16 products summed in pairs) and `vpaddd`,
+/// 16 MACs per pair. `Some` only when `isa` (capped at the CPU) is exactly `Avx2`: AVX-512
+/// machines run VNNI kernels, against which this would not be the peak.
+pub fn i8_madd_gmacs(isa: Isa) -> Option<f64> {
+    if isa.min(Isa::detect()) != Isa::Avx2 {
+        return None;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut best = f64::INFINITY;
+        let mut sink = 0i32;
+        for _ in 0..ROUNDS {
+            let t = Instant::now();
+            // SAFETY: Isa::detect() reported AVX2.
+            sink = sink.wrapping_add(unsafe { x86::round_madd_avx2() });
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        std::hint::black_box(sink);
+        Some((CHAINS * TRIPS * 16) as f64 / best / 1e9)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    None
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{CHAINS, TRIPS};
@@ -70,6 +95,30 @@ mod x86 {
             s = _mm256_add_ps(s, x);
         }
         _mm256_cvtss_f32(s)
+    }
+
+    /// One round of `TRIPS x CHAINS` `vpmaddwd` + `vpaddd` pairs; returns a lane of the sum.
+    ///
+    /// # Safety
+    /// The CPU supports AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn round_madd_avx2() -> i32 {
+        let b = _mm256_set1_epi16(std::hint::black_box(-2));
+        let mut acc = [_mm256_setzero_si256(); CHAINS];
+        for (i, x) in acc.iter_mut().enumerate() {
+            *x = _mm256_set1_epi32(i as i32);
+        }
+        for _ in 0..TRIPS {
+            for x in acc.iter_mut() {
+                // The sum feeds the next product, so nothing is loop-invariant.
+                *x = _mm256_add_epi32(*x, _mm256_madd_epi16(*x, b));
+            }
+        }
+        let mut s = _mm256_setzero_si256();
+        for x in acc {
+            s = _mm256_add_epi32(s, x);
+        }
+        _mm256_cvtsi256_si32(s)
     }
 
     /// [`round_avx2`] with 16-lane AVX-512 FMAs.
@@ -108,6 +157,10 @@ mod tests {
             let g = f32_fma_gmacs(Isa::detect()).expect("an FMA level");
             // Any FMA core runs at least one 8-lane FMA per ns, and none a thousand.
             assert!(g > 8.0 && g < 8000.0, "{g}");
+        }
+        match i8_madd_gmacs(Isa::detect()) {
+            Some(g) => assert!(Isa::detect() == Isa::Avx2 && g > 16.0 && g < 16000.0, "{g}"),
+            None => assert_ne!(Isa::detect(), Isa::Avx2),
         }
     }
 }

@@ -103,10 +103,13 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     let min = times[0];
     let p90 = times[(times.len() * 9 / 10).min(times.len() - 1)];
     if a.profile {
-        // The FMA peak is the reference for float formats only (integer kernels use other
-        // instructions).
-        let float = matches!(precision, "f32" | "f16");
-        let peak = if float { stairnet::ops::peak::f32_fma_gmacs(model.isa) } else { None };
+        // Each format against the peak of the instructions its kernels use: FMA for float
+        // formats, the AVX2 int16-pair multiply-add for the integer ones (on AVX2 machines).
+        let peak = match precision {
+            "f32" | "f16" => stairnet::ops::peak::f32_fma_gmacs(model.isa).map(|p| (p, "FMA")),
+            "int8" | "int16x8" => stairnet::ops::peak::i8_madd_gmacs(model.isa).map(|p| (p, "vpmaddwd")),
+            _ => None,
+        };
         print_profile(&mut session, &x, a.runs.min(50), peak)?;
     }
     let rss = peak_rss();
@@ -152,13 +155,14 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// Per-layer medians and, per op kind, time, share, MACs, GMAC/s and the share of the
-/// measured one-thread FMA peak (float formats at an FMA level; `threads` cores' worth).
+/// Per-layer medians and, per op kind, time, share, MACs, GMAC/s and the share of `peak`:
+/// the measured one-thread peak of the format's multiply-accumulate instruction and its name
+/// (`threads` cores' worth).
 fn print_profile(
     session: &mut stairnet::engine::Session,
     x: &Tensor,
     runs: usize,
-    peak: Option<f64>,
+    peak: Option<(f64, &str)>,
 ) -> Result<(), CliError> {
     let mut all: Vec<Vec<stairnet::engine::ProfileRow>> = Vec::new();
     for _ in 0..runs.max(1) {
@@ -178,10 +182,10 @@ fn print_profile(
         e.1 += all[0][i].macs;
         eprintln!("{:<28} {:<16} {:>10.4}", all[0][i].name, all[0][i].kind, med);
     }
-    let peak_all = peak.map(|p| p * session.threads() as f64);
-    match peak_all {
-        Some(p) => eprintln!(
-            "{:<20} {:>10} {:>7} {:>9} {:>8} {:>7}   (peak {p:.1} GMAC/s = {} thread(s) x measured FMA peak)",
+    let peak_all = peak.map(|(p, _)| p * session.threads() as f64);
+    match (peak_all, peak) {
+        (Some(p), Some((_, instr))) => eprintln!(
+            "{:<20} {:>10} {:>7} {:>9} {:>8} {:>7}   (peak {p:.1} GMAC/s = {} thread(s) x measured {instr} peak)",
             "kind",
             "ms",
             "%",
@@ -190,7 +194,7 @@ fn print_profile(
             "% peak",
             session.threads()
         ),
-        None => eprintln!("{:<20} {:>10} {:>7} {:>9} {:>8}", "kind", "ms", "%", "MMAC", "GMAC/s"),
+        _ => eprintln!("{:<20} {:>10} {:>7} {:>9} {:>8}", "kind", "ms", "%", "MMAC", "GMAC/s"),
     }
     let mut macs_total = 0u64;
     for (k, (v, macs)) in by_kind {
