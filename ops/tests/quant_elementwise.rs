@@ -82,6 +82,14 @@ proptest! {
             quantize_nchw_to_nhwc_i8_isa(isa, &x, c, hw, q, &mut got);
             prop_assert_eq!(&got, &want, "{:?} {:?}", isa, q);
         }
+        // Any pixel range (as a thread's share of the image) gives the same bytes.
+        let a = rng.below(hw + 1);
+        let b = a + rng.below(hw - a + 1);
+        for isa in [Isa::Scalar].into_iter().chain(isas()) {
+            let mut got = vec![0i8; c * (b - a)];
+            quantize_nchw_pixels_i8_isa(isa, &x, c, hw, a..b, q, &mut got);
+            prop_assert_eq!(&got[..], &want[a * c..b * c], "{:?} {:?} {}..{}", isa, q, a, b);
+        }
     }
 
     #[test]

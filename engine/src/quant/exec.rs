@@ -88,10 +88,15 @@ pub(crate) fn execute(
         let s = plan.input_shape;
         let (img, hw) = (s.image_len(), s.h * s.w);
         let dst = &mut a[plan.input.clone()];
-        for b in 0..s.n {
-            let (x, o) = (&input[b * img..(b + 1) * img], &mut dst[b * img..(b + 1) * img]);
-            quantize::quantize_nchw_to_nhwc_i8(x, s.c, hw, iq, o);
-        }
+        let isa = stairnet_ops::Isa::detect();
+        // Split over image rows like the layers (each thread quantizes the rows it reads first).
+        for_rows(pool, threads, 1, s.n * s.h, s.w * s.c, 1, dst, |rows, o| {
+            for_images(rows, s.h, |b, r, off| {
+                let x = &input[b * img..(b + 1) * img];
+                let o = &mut o[off * s.w * s.c..(off + r.len()) * s.w * s.c];
+                quantize::quantize_nchw_pixels_i8_isa(isa, x, s.c, hw, r.start * s.w..r.end * s.w, iq, o);
+            });
+        });
         tick(&mut times);
         for step in &plan.steps {
             run_step8(q, &q.nodes[step.node], step, a, pool, threads);

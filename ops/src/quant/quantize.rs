@@ -196,20 +196,48 @@ pub fn quantize_nchw_to_nhwc_i8_isa(
     out: &mut [i8],
 ) {
     assert!(src.len() == c * hw && out.len() == c * hw, "quantize_nchw_to_nhwc_i8: length mismatch");
+    quantize_nchw_pixels_i8_isa(isa, src, c, hw, 0..hw, q, out)
+}
+
+/// The pixels `px` of [`quantize_nchw_to_nhwc_i8`] (for splitting an image across threads):
+/// `out[(p − px.start)·c + ch] = q.quantize(src[ch·hw + p], −128, 127)` for `p` in `px`.
+/// The result does not depend on how an image is cut into pixel ranges.
+///
+/// # Panics
+/// If `src.len()` is not `c · hw`, `px` is not inside `0..hw` or `out.len()` is not
+/// `c · px.len()`.
+pub fn quantize_nchw_pixels_i8_isa(
+    isa: Isa,
+    src: &[f32],
+    c: usize,
+    hw: usize,
+    px: std::ops::Range<usize>,
+    q: QuantParams,
+    out: &mut [i8],
+) {
+    assert!(
+        src.len() == c * hw && px.start <= px.end && px.end <= hw && out.len() == c * px.len(),
+        "quantize_nchw_pixels_i8: length mismatch"
+    );
     #[cfg(target_arch = "x86_64")]
     if use_avx512(isa) {
-        // SAFETY: AVX-512 is supported; the lengths agree.
-        unsafe { quantize_nchw_avx512(src, c, hw, q, out) };
+        // SAFETY: AVX-512 is supported; planes of `hw` values from `px.start` hold `px.len()`
+        // pixels inside src (checked above), out has `c · px.len()` bytes.
+        unsafe { quantize_nchw_avx512(&src[px.start..], c, hw, px.len(), q, out) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
     if use_avx2(isa) {
-        // SAFETY: AVX2 is supported; the lengths agree.
-        unsafe { quantize_nchw_avx2(src, c, hw, q, out) };
+        // SAFETY: AVX2 is supported; the lengths agree (as above).
+        unsafe { quantize_nchw_avx2(&src[px.start..], c, hw, px.len(), q, out) };
         return;
     }
     let _ = isa;
-    quantize_nchw_to_nhwc_i8_scalar(src, c, hw, q, out)
+    for ch in 0..c {
+        for (i, p) in px.clone().enumerate() {
+            out[i * c + ch] = q.quantize(src[ch * hw + p], -128, 127) as i8;
+        }
+    }
 }
 
 /// Reference of [`quantize_nchw_to_nhwc_i8`].
@@ -254,21 +282,57 @@ fn quantize8_avx2(v: __m256, scale: __m256d, lo: __m256d, hi: __m256d, zp: __m25
 
 /// 8 pixels at a time: each plane's 8 values are quantized in a register, packed to bytes and
 /// written to their interleaved places; the last partial block goes through a stack copy.
+/// Planes start `stride` values apart in `src`; `np_all` pixels of each are converted.
 ///
 /// # Safety
-/// The CPU supports AVX2; `src.len() == out.len() == c · hw`.
+/// The CPU supports AVX2; `src` holds `(c − 1) · stride + np_all` values (when `c > 0`) and
+/// `out.len() == c · np_all`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn quantize_nchw_avx2(src: &[f32], c: usize, hw: usize, q: QuantParams, out: &mut [i8]) {
+unsafe fn quantize_nchw_avx2(
+    src: &[f32],
+    c: usize,
+    stride: usize,
+    np_all: usize,
+    q: QuantParams,
+    out: &mut [i8],
+) {
     let scale = _mm256_set1_pd(q.scale as f64);
     let lo = _mm256_set1_pd((-128 - q.zero_point as i64) as f64);
     let hi = _mm256_set1_pd((127 - q.zero_point as i64) as f64);
     let zp = _mm256_set1_epi32(q.zero_point);
     let mut p = 0;
-    while p < hw {
-        let np = (hw - p).min(8);
+    if c == 3 {
+        // RGB: the three planes' 8 bytes are interleaved into 24 output bytes by two pairs of
+        // byte shuffles (output byte t is pixel t / 3 of plane t % 3).
+        let (m_rg, m_b) = rgb_shuffles();
+        let bytes8 = |ptr: *const f32| {
+            // SAFETY: the caller passes 8 readable values; AVX2 is supported.
+            unsafe {
+                let y = quantize8_avx2(_mm256_loadu_ps(ptr), scale, lo, hi, zp);
+                let h = _mm_packs_epi32(_mm256_castsi256_si128(y), _mm256_extracti128_si256::<1>(y));
+                _mm_packs_epi16(h, h)
+            }
+        };
+        while p + 8 <= np_all {
+            let (r, g, b) = (&src[p..p + 8], &src[stride + p..stride + p + 8], &src[2 * stride + p..][..8]);
+            let dst = &mut out[3 * p..3 * p + 24];
+            // SAFETY: r, g, b hold 8 values each; dst has 24 bytes (16 + 8 stored).
+            unsafe {
+                let rg = _mm_unpacklo_epi64(bytes8(r.as_ptr()), bytes8(g.as_ptr()));
+                let bb = bytes8(b.as_ptr());
+                let lo16 = _mm_or_si128(_mm_shuffle_epi8(rg, m_rg[0]), _mm_shuffle_epi8(bb, m_b[0]));
+                let hi8 = _mm_or_si128(_mm_shuffle_epi8(rg, m_rg[1]), _mm_shuffle_epi8(bb, m_b[1]));
+                _mm_storeu_si128(dst.as_mut_ptr().cast(), lo16);
+                _mm_storel_epi64(dst.as_mut_ptr().add(16).cast(), hi8);
+            }
+            p += 8;
+        }
+    }
+    while p < np_all {
+        let np = (np_all - p).min(8);
         for ch in 0..c {
-            let plane = &src[ch * hw + p..ch * hw + p + np];
+            let plane = &src[ch * stride + p..ch * stride + p + np];
             let mut buf = [0f32; 8];
             let ptr = if np == 8 {
                 plane.as_ptr()
@@ -292,32 +356,62 @@ unsafe fn quantize_nchw_avx2(src: &[f32], c: usize, hw: usize, q: QuantParams, o
     }
 }
 
+/// `pshufb` masks interleaving 8 pixels of 3 planes: `[rg, b]` for output bytes `0..16` and
+/// `16..24`, where `rg` holds plane 0's bytes then plane 1's and `b` plane 2's (0x80 = zero).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn rgb_shuffles() -> ([__m128i; 2], [__m128i; 2]) {
+    let (mut rg, mut b) = ([[0x80u8; 16]; 2], [[0x80u8; 16]; 2]);
+    for t in 0..24 {
+        let (half, i) = (t / 16, t % 16);
+        let (px, ch) = ((t / 3) as u8, t % 3);
+        match ch {
+            0 => rg[half][i] = px,
+            1 => rg[half][i] = 8 + px,
+            _ => b[half][i] = px,
+        }
+    }
+    // SAFETY: each array has 16 bytes.
+    let load = |m: &[u8; 16]| unsafe { _mm_loadu_si128(m.as_ptr().cast()) };
+    ([load(&rg[0]), load(&rg[1])], [load(&b[0]), load(&b[1])])
+}
+
 /// 16 pixels at a time: each plane's 16 values are quantized into a register, then the
 /// bytes are interleaved (one VBMI byte permute for 3 channels, a small stack copy otherwise).
 ///
+/// Planes start `stride` values apart in `src`; `np_all` pixels of each are converted.
+///
 /// # Safety
-/// The CPU supports AVX-512 F/BW/VL/DQ; `src.len() == out.len() == c · hw`.
+/// The CPU supports AVX-512 F/BW/VL/DQ; `src` holds `(c − 1) · stride + np_all` values (when
+/// `c > 0`) and `out.len() == c · np_all`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq")]
-unsafe fn quantize_nchw_avx512(src: &[f32], c: usize, hw: usize, q: QuantParams, out: &mut [i8]) {
+unsafe fn quantize_nchw_avx512(
+    src: &[f32],
+    c: usize,
+    stride: usize,
+    np_all: usize,
+    q: QuantParams,
+    out: &mut [i8],
+) {
     let k = Quant16::new(q);
     if c == 1 {
-        // SAFETY: same preconditions.
-        return unsafe { quantize_avx512(src, q, out) };
+        // SAFETY: same preconditions; the one plane's np_all values are inside src.
+        return unsafe { quantize_avx512(&src[..np_all], q, out) };
     }
     if c == 3 && std::is_x86_feature_detected!("avx512vbmi") {
         // SAFETY: VBMI is present; same preconditions.
-        return unsafe { quantize_nchw3_vbmi(src, hw, &k, out) };
+        return unsafe { quantize_nchw3_vbmi(src, stride, np_all, &k, out) };
     }
     let mut buf = [0i8; 16];
     let mut p = 0;
-    while p < hw {
-        let np = (hw - p).min(16);
+    while p < np_all {
+        let np = (np_all - p).min(16);
         let m = ((1u32 << np) - 1) as u16;
         for ch in 0..c {
             // SAFETY: lanes of m are pixels p..p + np of plane ch, inside src; buf has 16 bytes.
             unsafe {
-                let v = _mm512_maskz_loadu_ps(m, src.as_ptr().add(ch * hw + p));
+                let v = _mm512_maskz_loadu_ps(m, src.as_ptr().add(ch * stride + p));
                 _mm_storeu_si128(buf.as_mut_ptr().cast(), k.quantize(v));
             }
             for (j, &b) in buf[..np].iter().enumerate() {
@@ -331,10 +425,11 @@ unsafe fn quantize_nchw_avx512(src: &[f32], c: usize, hw: usize, q: QuantParams,
 /// The 3-channel case of [`quantize_nchw_avx512`]: 48 interleaved bytes per 16 pixels.
 ///
 /// # Safety
-/// The CPU supports AVX-512 F/BW/VL/DQ and VBMI; `src.len() == out.len() == 3 · hw`.
+/// The CPU supports AVX-512 F/BW/VL/DQ and VBMI; `src` holds `2 · stride + np_all` values
+/// (planes `stride` apart) and `out.len() == 3 · np_all`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512dq,avx512vbmi")]
-unsafe fn quantize_nchw3_vbmi(src: &[f32], hw: usize, k: &Quant16, out: &mut [i8]) {
+unsafe fn quantize_nchw3_vbmi(src: &[f32], stride: usize, np_all: usize, k: &Quant16, out: &mut [i8]) {
     // Output byte j of a block is pixel j / 3 of plane j % 3, which sits at byte
     // 16·(j % 3) + j / 3 of the register holding the three planes' bytes.
     let mut idx = [0u8; 64];
@@ -344,15 +439,15 @@ unsafe fn quantize_nchw3_vbmi(src: &[f32], hw: usize, k: &Quant16, out: &mut [i8
     // SAFETY: idx has 64 bytes.
     let idx = unsafe { _mm512_loadu_si512(idx.as_ptr().cast()) };
     let mut p = 0;
-    while p < hw {
-        let np = (hw - p).min(16);
+    while p < np_all {
+        let np = (np_all - p).min(16);
         let m = ((1u32 << np) - 1) as u16;
         // SAFETY: lanes of m are pixels p..p + np of each plane, inside src; the store mask
         // covers bytes 3p..3(p + np) of out.
         unsafe {
             let a = k.quantize(_mm512_maskz_loadu_ps(m, src.as_ptr().add(p)));
-            let b = k.quantize(_mm512_maskz_loadu_ps(m, src.as_ptr().add(hw + p)));
-            let cc = k.quantize(_mm512_maskz_loadu_ps(m, src.as_ptr().add(2 * hw + p)));
+            let b = k.quantize(_mm512_maskz_loadu_ps(m, src.as_ptr().add(stride + p)));
+            let cc = k.quantize(_mm512_maskz_loadu_ps(m, src.as_ptr().add(2 * stride + p)));
             let z = _mm512_inserti32x4::<2>(_mm512_inserti32x4::<1>(_mm512_castsi128_si512(a), b), cc);
             let y = _mm512_permutexvar_epi8(idx, z);
             let sm: u64 = if np == 16 { (1u64 << 48) - 1 } else { (1u64 << (3 * np)) - 1 };
