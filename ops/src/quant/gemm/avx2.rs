@@ -23,7 +23,7 @@ use crate::quant::{AddParams, Rounding};
 use crate::Isa;
 use std::arch::x86_64::*;
 
-/// `i8_gemm_6x16c2_avx2`: AVX2 without VNNI; 6x16 and 12x8 tiles over int16 pairs.
+/// `i8_gemm_6x16c2_avx2`: AVX2 without VNNI; 6x16 and 6x8 tiles over int16 pairs.
 pub(super) const VARIANT_AVX2: QGemmVariant = QGemmVariant {
     name: "i8_gemm_6x16c2_avx2",
     isa: Isa::Avx2,
@@ -941,14 +941,20 @@ unsafe fn tile_pair<const R: usize, const NV: usize, S: RowSink<NV>>(
     }
 }
 
-/// Runs every tile of a row block over a one-vector panel (tiles of up to 12 rows).
+/// Rows of the one-vector tiles: with 12 (the register file's limit for accumulators plus one
+/// weight vector) LLVM hoists the 12 broadcasts of a K pair ahead of the multiplies and spills
+/// 9 accumulators, a load and a store per `vpmaddwd` (3136 x 144 x 24 + add: the 8-column
+/// panel took 39% of the time for a third of the work); 6 rows need 13 registers.
+const MR1: usize = 6;
+
+/// Runs every tile of a row block over a one-vector panel (tiles of up to [`MR1`] rows).
 ///
 /// # Safety
 /// As [`tile_pair`] for the whole block (`p` a checked panel of the widening driver).
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tiles_nv1<S: RowSink<1>>(p: &PanelArgs, sink: &S) {
     let (kp, pairs) = (4 * p.k.div_ceil(4), p.k.div_ceil(2));
-    let tiles = p.rows.div_ceil(12);
+    let tiles = p.rows.div_ceil(MR1);
     for t in 0..tiles {
         let (i0, rows) = row_tile(p.rows, tiles, t);
         macro_rules! arms {
@@ -960,7 +966,7 @@ unsafe fn tiles_nv1<S: RowSink<1>>(p: &PanelArgs, sink: &S) {
                 }
             };
         }
-        arms!(1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12)
+        arms!(1, 2, 3, 4, 5, 6)
     }
 }
 
@@ -1036,7 +1042,7 @@ macro_rules! panel_pair_fn {
 panel_pair_fn!(panel_pair_nv1, 1, tiles_nv1);
 panel_pair_fn!(panel_pair_nv2, 2, tiles_nv2);
 
-/// See [`super::PanelFn`]: the AVX2 int16-pair variant (12x8 and 6x16 tiles).
+/// See [`super::PanelFn`]: the AVX2 int16-pair variant (6x8 and 6x16 tiles).
 ///
 /// # Safety
 /// As [`super::PanelFn`]; the CPU supports AVX2; `p.a16` is the widened block.
