@@ -471,23 +471,59 @@ unsafe fn row3<const SW: usize, const SINGLE: bool, const FULL: bool>(
     // SAFETY: pixel ox reads column vectors 2 (ox SW + kx) (+ 1), kx < 3, inside the row's
     // ncols = (ow − 1) SW + 3; its store covers a.n bytes of pixel ox.
     unsafe {
-        for ox in 0..a.ow {
-            let q = cols.add(2 * ox * SW);
-            let mut acc = a.bv;
-            for kx in 0..3 {
-                acc = _mm256_add_epi32(acc, _mm256_madd_epi16(*q.add(2 * kx), a.w01[kx]));
-                acc = _mm256_add_epi32(acc, _mm256_madd_epi16(*q.add(2 * kx + 1), a.w2[kx]));
+        let mut ox = 0;
+        while ox + PX3 <= a.ow {
+            pixels3::<PX3, SW, SINGLE, FULL>(a, req, cols, ox);
+            ox += PX3;
+        }
+        while ox < a.ow {
+            pixels3::<1, SW, SINGLE, FULL>(a, req, cols, ox);
+            ox += 1;
+        }
+    }
+}
+
+/// Output pixels per step of [`row3`]. One pixel's multiply-adds and requantisation are a
+/// dependency chain of about 30 cycles and 40 vector operations; written one pixel after
+/// another, the vector scheduler held little more than one chain and the row ran at about
+/// 22 cycles per pixel. Four pixels side by side give it four independent chains.
+#[cfg(target_arch = "x86_64")]
+const PX3: usize = 4;
+
+/// `P` pixels from `ox` of [`row3`], their chains interleaved.
+///
+/// # Safety
+/// As [`row3`], with pixels `ox .. ox + P` inside the row.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn pixels3<const P: usize, const SW: usize, const SINGLE: bool, const FULL: bool>(
+    a: &Row3,
+    req: &Req256,
+    cols: *const __m256i,
+    ox: usize,
+) {
+    // SAFETY: forwarded to the caller.
+    unsafe {
+        let mut acc = [a.bv; P];
+        for kx in 0..3 {
+            for (p, y) in acc.iter_mut().enumerate() {
+                let q = cols.add(2 * (ox + p) * SW + 2 * kx);
+                *y = _mm256_add_epi32(*y, _mm256_madd_epi16(*q, a.w01[kx]));
+                *y = _mm256_add_epi32(*y, _mm256_madd_epi16(*q.add(1), a.w2[kx]));
             }
-            let y = req.apply_k::<SINGLE>(acc);
-            let h = _mm_packs_epi32(_mm256_castsi256_si128(y), _mm256_extracti128_si256::<1>(y));
+        }
+        let y: [__m256i; P] = std::array::from_fn(|p| req.apply_k::<SINGLE>(acc[p]));
+        for (p, y) in y.iter().enumerate() {
+            let h = _mm_packs_epi32(_mm256_castsi256_si128(*y), _mm256_extracti128_si256::<1>(*y));
             let bytes = _mm_packs_epi16(h, h);
-            let p = a.dst.add(ox * a.c);
+            let d = a.dst.add((ox + p) * a.c);
             if FULL {
-                _mm_storel_epi64(p as *mut __m128i, bytes);
+                _mm_storel_epi64(d as *mut __m128i, bytes);
             } else {
                 let mut t = [0i8; 16];
                 _mm_storeu_si128(t.as_mut_ptr() as *mut __m128i, bytes);
-                std::ptr::copy_nonoverlapping(t.as_ptr(), p, a.n);
+                std::ptr::copy_nonoverlapping(t.as_ptr(), d, a.n);
             }
         }
     }
