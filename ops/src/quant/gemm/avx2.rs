@@ -711,6 +711,20 @@ trait RowSink<const NV: usize> {
     /// AVX2.
     unsafe fn row(&self, br: usize, r: usize, acc: &[__m256i; NV]);
 
+    /// Finishes block rows `br` and `br + 1` (tile rows `r`, `r + 1`); sinks whose row work is
+    /// a long dependency chain interleave the two rows' chains.
+    ///
+    /// # Safety
+    /// As [`RowSink::row`] for both rows.
+    #[inline]
+    unsafe fn rows2(&self, br: usize, r: usize, a0: &[__m256i; NV], a1: &[__m256i; NV]) {
+        // SAFETY: forwarded to the caller.
+        unsafe {
+            self.row(br, r, a0);
+            self.row(br + 1, r + 1, a1);
+        }
+    }
+
     /// Called after each tile of `rows` rows starting at block row `i0`.
     ///
     /// # Safety
@@ -746,6 +760,61 @@ impl Mq {
             let r = _mm256_srav_epi32(t, self.rsh);
             _mm256_sub_epi32(r, _mm256_cmpgt_epi32(rem, thr))
         }
+    }
+}
+
+impl Mq {
+    /// [`Mq::apply_k`] of two rows of `NV` vectors (vector `v` of both rows with `mq[v]`),
+    /// written one operation across all `2 * NV` vectors at a time so that the out-of-order
+    /// core sees the independent chains together. Same operations per vector, so the same
+    /// results.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn apply_rows<const SINGLE: bool, const NV: usize>(
+        mq: &[Mq; NV],
+        x0: &[__m256i; NV],
+        x1: &[__m256i; NV],
+    ) -> [[__m256i; NV]; 2] {
+        if SINGLE {
+            return [
+                std::array::from_fn(|v| mq[v].apply_k::<true>(x0[v])),
+                std::array::from_fn(|v| mq[v].apply_k::<true>(x1[v])),
+            ];
+        }
+        let xs = [*x0, *x1];
+        let nudge = _mm256_set1_epi64x(1 << 30);
+        let x: [[__m256i; NV]; 2] =
+            std::array::from_fn(|i| std::array::from_fn(|v| _mm256_sllv_epi32(xs[i][v], mq[v].lsh)));
+        let pe: [[__m256i; NV]; 2] = std::array::from_fn(|i| {
+            std::array::from_fn(|v| _mm256_add_epi64(_mm256_mul_epi32(x[i][v], mq[v].m), nudge))
+        });
+        let po: [[__m256i; NV]; 2] = std::array::from_fn(|i| {
+            std::array::from_fn(|v| {
+                _mm256_add_epi64(_mm256_mul_epi32(_mm256_shuffle_epi32::<0xF5>(x[i][v]), mq[v].m_odd), nudge)
+            })
+        });
+        let t: [[__m256i; NV]; 2] = std::array::from_fn(|i| {
+            std::array::from_fn(|v| {
+                _mm256_blend_epi32::<0b1010_1010>(
+                    _mm256_srli_epi64::<31>(pe[i][v]),
+                    _mm256_slli_epi64::<1>(po[i][v]),
+                )
+            })
+        });
+        let t: [[__m256i; NV]; 2] = std::array::from_fn(|i| {
+            std::array::from_fn(|v| {
+                _mm256_xor_si256(t[i][v], _mm256_cmpeq_epi32(t[i][v], _mm256_set1_epi32(i32::MIN)))
+            })
+        });
+        std::array::from_fn(|i| {
+            std::array::from_fn(|v| {
+                let q = &mq[v];
+                let rem = _mm256_and_si256(t[i][v], q.rmask);
+                let thr = _mm256_sub_epi32(q.rhalf, _mm256_srai_epi32::<31>(t[i][v]));
+                let r = _mm256_srav_epi32(t[i][v], q.rsh);
+                _mm256_sub_epi32(r, _mm256_cmpgt_epi32(rem, thr))
+            })
+        })
     }
 }
 
@@ -827,6 +896,43 @@ impl<const NV: usize, const FULL: bool, const SINGLE: bool, const ADD: u8> Q8Row
 impl<const NV: usize, const FULL: bool, const SINGLE: bool, const ADD: u8> RowSink<NV>
     for Q8Rows<NV, FULL, SINGLE, ADD>
 {
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows2(&self, br: usize, r: usize, a0: &[__m256i; NV], a1: &[__m256i; NV]) {
+        // SAFETY: forwarded to the caller (both rows inside the block).
+        unsafe {
+            if ADD != 0 {
+                self.row(br, r, a0);
+                self.row(br + 1, r + 1, a1);
+                return;
+            }
+            // The 2 * NV requantisations side by side, one operation across all of them at a
+            // time, so that their dependency chains overlap.
+            let x0: [__m256i; NV] = std::array::from_fn(|v| _mm256_add_epi32(a0[v], self.colterm[v]));
+            let x1: [__m256i; NV] = std::array::from_fn(|v| _mm256_add_epi32(a1[v], self.colterm[v]));
+            let y0 = Mq::apply_rows::<SINGLE, NV>(&self.mq, &x0, &x1);
+            let mut b = [_mm_setzero_si128(); 2];
+            for (i, yr) in y0.iter().enumerate() {
+                let yz: [__m256i; NV] = std::array::from_fn(|v| _mm256_add_epi32(yr[v], self.zp));
+                b[i] = _mm_min_epi8(_mm_max_epi8(pack_i8::<NV>(&yz), self.lo8), self.hi8);
+            }
+            for (i, bytes) in b.iter().enumerate() {
+                let dst = self.c.add((br + i) * self.ldc);
+                if FULL {
+                    if NV == 2 {
+                        _mm_storeu_si128(dst as *mut __m128i, *bytes);
+                    } else {
+                        _mm_storel_epi64(dst as *mut __m128i, *bytes);
+                    }
+                } else {
+                    let mut tmp = [0i8; 16];
+                    _mm_storeu_si128(tmp.as_mut_ptr() as *mut __m128i, *bytes);
+                    std::ptr::copy_nonoverlapping(tmp.as_ptr(), dst, self.ncols);
+                }
+            }
+        }
+    }
+
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn row(&self, br: usize, _r: usize, acc: &[__m256i; NV]) {
@@ -934,8 +1040,13 @@ unsafe fn tile_pair<const R: usize, const NV: usize, S: RowSink<NV>>(
                 }
             }
         }
-        for (r, row) in acc.iter().enumerate() {
-            sink.row(i0 + r, r, row);
+        let mut r = 0;
+        while r + 2 <= R {
+            sink.rows2(i0 + r, r, &acc[r], &acc[r + 1]);
+            r += 2;
+        }
+        if r < R {
+            sink.row(i0 + r, r, &acc[r]);
         }
         sink.tile_done(i0, R);
     }
