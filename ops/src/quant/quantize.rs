@@ -219,6 +219,9 @@ pub fn quantize_nchw_pixels_i8_isa(
         src.len() == c * hw && px.start <= px.end && px.end <= hw && out.len() == c * px.len(),
         "quantize_nchw_pixels_i8: length mismatch"
     );
+    if c == 0 || px.is_empty() {
+        return;
+    }
     #[cfg(target_arch = "x86_64")]
     if use_avx512(isa) {
         // SAFETY: AVX-512 is supported; planes of `hw` values from `px.start` hold `px.len()`
