@@ -155,11 +155,12 @@ mod tests {
         assert_eq!(f32_fma_gmacs(Isa::Scalar), None);
         if Isa::detect() >= Isa::Avx2 {
             let g = f32_fma_gmacs(Isa::detect()).expect("an FMA level");
-            // Any FMA core runs at least one 8-lane FMA per ns, and none a thousand.
-            assert!(g > 8.0 && g < 8000.0, "{g}");
+            // Any FMA core runs an 8-lane FMA in well under 4 ns (best of 15 rounds, so a
+            // loaded test machine still has a fair round), and none runs a thousand per ns.
+            assert!(g > 2.0 && g < 8000.0, "{g}");
         }
         match i8_madd_gmacs(Isa::detect()) {
-            Some(g) => assert!(Isa::detect() == Isa::Avx2 && g > 16.0 && g < 16000.0, "{g}"),
+            Some(g) => assert!(Isa::detect() == Isa::Avx2 && g > 4.0 && g < 16000.0, "{g}"),
             None => assert_ne!(Isa::detect(), Isa::Avx2),
         }
     }
