@@ -385,7 +385,8 @@ mod x86 {
                         *x = _mm512_fmadd_ps(qv, kv[v], *x);
                     }
                 }
-                kp = kp.add(np);
+                // wrapping: after the last step the pointer may pass the end (never read).
+                kp = kp.wrapping_add(np);
             }
             for (b, row) in acc.iter().enumerate() {
                 for (v, x) in row.iter().enumerate() {
@@ -424,7 +425,8 @@ mod x86 {
                         *x = _mm512_fmadd_ps(pv, vv[c], *x);
                     }
                 }
-                vp = vp.add(hp);
+                // wrapping: after the last row the pointer may pass the end (never read).
+                vp = vp.wrapping_add(hp);
             }
             for (b, row) in acc.iter().enumerate() {
                 for (c, x) in row.iter().enumerate() {
@@ -625,7 +627,8 @@ mod x86 {
                         *x = _mm256_fmadd_ps(qv, kv[v], *x);
                     }
                 }
-                kp = kp.add(np);
+                // wrapping: after the last step the pointer may pass the end (never read).
+                kp = kp.wrapping_add(np);
             }
             for (b, row) in acc.iter().enumerate() {
                 for (v, x) in row.iter().enumerate() {
@@ -671,7 +674,8 @@ mod x86 {
                         *x = _mm256_fmadd_ps(pv, vv[c], *x);
                     }
                 }
-                vp = vp.add(hp);
+                // wrapping: after the last row the pointer may pass the end (never read).
+                vp = vp.wrapping_add(hp);
             }
             for (b, row) in acc.iter().enumerate() {
                 for (c, x) in row.iter().enumerate() {
