@@ -272,6 +272,8 @@ unsafe fn px_block<const FULL: bool, const NVB: usize, const P: usize>(a: &Px<'_
     }
 }
 
+/// # Safety
+/// Never callable: AVX2 is never detected off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn run(
     _: &ConvShape,

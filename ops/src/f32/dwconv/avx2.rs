@@ -484,6 +484,8 @@ unsafe fn generic(
     }
 }
 
+/// # Safety
+/// Never callable: AVX2 is never detected off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize>(
@@ -499,6 +501,8 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize
     unreachable!("AVX2 is never detected off x86-64")
 }
 
+/// # Safety
+/// Never callable: AVX2 is never detected off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn generic(

@@ -64,6 +64,8 @@ unsafe fn tile(rows: usize, w: usize, t: &TileArgs) {
     }
 }
 
+/// # Safety
+/// Never callable: AVX2 is never detected off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn tile(_rows: usize, _w: usize, _t: &TileArgs) {
     unreachable!("AVX2 is never detected off x86-64")

@@ -896,6 +896,8 @@ impl<const NV: usize, const FULL: bool, const SINGLE: bool, const ADD: u8> Q8Row
 impl<const NV: usize, const FULL: bool, const SINGLE: bool, const ADD: u8> RowSink<NV>
     for Q8Rows<NV, FULL, SINGLE, ADD>
 {
+    /// # Safety
+    /// As the `RowSink` method it implements; the CPU supports AVX2 and FMA.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn rows2(&self, br: usize, r: usize, a0: &[__m256i; NV], a1: &[__m256i; NV]) {
@@ -933,6 +935,8 @@ impl<const NV: usize, const FULL: bool, const SINGLE: bool, const ADD: u8> RowSi
         }
     }
 
+    /// # Safety
+    /// As the `RowSink` method it implements; the CPU supports AVX2 and FMA.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn row(&self, br: usize, _r: usize, acc: &[__m256i; NV]) {
@@ -988,6 +992,8 @@ struct RawRows<'a, const NV: usize> {
 }
 
 impl<const NV: usize> RowSink<NV> for RawRows<'_, NV> {
+    /// # Safety
+    /// As the `RowSink` method it implements; the CPU supports AVX2 and FMA.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn row(&self, _br: usize, r: usize, acc: &[__m256i; NV]) {
@@ -1000,6 +1006,8 @@ impl<const NV: usize> RowSink<NV> for RawRows<'_, NV> {
         }
     }
 
+    /// # Safety
+    /// As the `RowSink` method it implements; the CPU supports AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tile_done(&self, i0: usize, rows: usize) {
         // SAFETY: the tile's rows are inside the block (caller); AccBuf holds them.
