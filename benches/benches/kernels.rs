@@ -245,7 +245,7 @@ fn bench_attention(c: &mut Criterion) {
                 continue;
             }
             let id = BenchmarkId::new(
-                label(attention::VARIANT_NAMES[isa as usize], isa),
+                label(attention::VARIANT_NAMES[isa.level() as usize], isa),
                 format!("n{n}_d{d}_h{heads}"),
             );
             g.bench_function(id, |b| {

@@ -705,6 +705,7 @@ fn run_step(model: &Model, step: &Step, arena: &mut [f32], pool: Option<&rayon::
         (Op::GlobalAvgPool, StepGeom::Pool { hw }) => {
             for b in 0..xs.n {
                 pool::global_avg_pool(
+                    model.isa,
                     hw,
                     xs.c,
                     &x[b * hw * xs.c..(b + 1) * hw * xs.c],

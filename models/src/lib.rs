@@ -60,7 +60,7 @@ pub fn resolve_arch<'a>(arch: Option<&'a str>, file: &'a WeightFile) -> Result<&
 /// Builds `arch` (or the file's `arch` metadata) from a weight file.
 pub fn build(arch: Option<&str>, file: &WeightFile, opts: &BuildOptions) -> Result<Model, Error> {
     let name = resolve_arch(arch, file)?;
-    let isa = opts.isa.min(Isa::detect());
+    let isa = opts.isa.intersect(Isa::detect());
     let format = QFormat::of_file(file)?;
     let known = ARCHITECTURES.contains(&name);
     if known && format.is_some() && !CONV_ARCHS.contains(&name) && format != Some(QFormat::F16) {

@@ -6,6 +6,7 @@
 //! rounds, so a preempted round does not count. It measures what the core sustains at its
 //! current clock, not a data-sheet figure.
 
+use crate::isa::Level;
 use crate::Isa;
 use std::time::Instant;
 
@@ -20,14 +21,14 @@ const ROUNDS: usize = 15;
 /// FMA instructions of `isa` (capped at what the CPU supports), or `None` below `Avx2` (no
 /// FMA kernels there to compare with).
 pub fn f32_fma_gmacs(isa: Isa) -> Option<f64> {
-    let isa = isa.min(Isa::detect());
-    let (lanes, round): (usize, fn() -> f32) = match isa {
-        Isa::Scalar | Isa::Wide => return None,
+    let isa = isa.intersect(Isa::detect());
+    let (lanes, round): (usize, fn() -> f32) = match isa.level() {
+        Level::Scalar | Level::Wide => return None,
         #[cfg(target_arch = "x86_64")]
         // SAFETY (both arms): Isa::detect() reported the round's features.
-        Isa::Avx2 => (8, || unsafe { x86::round_avx2() }),
+        Level::Avx2 => (8, || unsafe { x86::round_avx2() }),
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => (16, || unsafe { x86::round_avx512() }),
+        Level::Avx512 => (16, || unsafe { x86::round_avx512() }),
         #[cfg(not(target_arch = "x86_64"))]
         _ => return None,
     };
@@ -42,12 +43,18 @@ pub fn f32_fma_gmacs(isa: Isa) -> Option<f64> {
     Some((CHAINS * TRIPS * lanes) as f64 / best / 1e9)
 }
 
+/// True when the AVX2 int8 kernels (not VNNI ones) run under the cap `isa` on this CPU.
+fn runs_avx2_int8(isa: Isa) -> bool {
+    let c = isa.intersect(Isa::detect());
+    c.level() == Level::Avx2 && !c.has(crate::isa::Feature::AvxVnni)
+}
+
 /// int8 multiply-accumulates per second (10^9) that one thread sustains with the instruction
 /// pair of the AVX2 int8 kernels: `vpmaddwd` (16 int16 products summed in pairs) and `vpaddd`,
-/// 16 MACs per pair. `Some` only when `isa` (capped at the CPU) is exactly `Avx2`: AVX-512
-/// machines run VNNI kernels, against which this would not be the peak.
+/// 16 MACs per pair. `Some` only when `isa` (capped at the CPU) is at the AVX2 level without
+/// AVX-VNNI: other machines run VNNI kernels, against which this would not be the peak.
 pub fn i8_madd_gmacs(isa: Isa) -> Option<f64> {
-    if isa.min(Isa::detect()) != Isa::Avx2 {
+    if !runs_avx2_int8(isa) {
         return None;
     }
     #[cfg(target_arch = "x86_64")]
@@ -160,8 +167,8 @@ mod tests {
             assert!(g > 2.0 && g < 8000.0, "{g}");
         }
         match i8_madd_gmacs(Isa::detect()) {
-            Some(g) => assert!(Isa::detect() == Isa::Avx2 && g > 4.0 && g < 16000.0, "{g}"),
-            None => assert_ne!(Isa::detect(), Isa::Avx2),
+            Some(g) => assert!(runs_avx2_int8(Isa::detect()) && g > 4.0 && g < 16000.0, "{g}"),
+            None => assert!(!runs_avx2_int8(Isa::detect())),
         }
     }
 }

@@ -310,7 +310,7 @@ fn conv_pack_rule() {
     // `pack` applies the rule under the CPU's ISA.
     let w = vec![0.5; 48 * 48 * 9];
     let p = PackedConv::pack(Isa::Avx512, 48, 48, 3, 3, &w);
-    assert_eq!(p.variant().name, choose(Isa::detect().min(Isa::Avx512), 48, 432).name);
+    assert_eq!(p.variant().name, choose(Isa::detect().intersect(Isa::Avx512), 48, 432).name);
     assert_eq!(p.variant().is_im2col(), Isa::detect() >= Isa::Wide);
 }
 

@@ -55,7 +55,7 @@ fn pool_all_supported_variants_exercised() {
 fn pool_default_entry_point_matches_reference() {
     let input: Vec<f32> = (0..49 * 1280).map(|i| (i % 13) as f32 - 6.0).collect();
     let (mut a, mut b) = (vec![0.0; 1280], vec![0.0; 1280]);
-    global_avg_pool(49, 1280, &input, &mut a);
+    global_avg_pool(stairnet_ops::Isa::detect(), 49, 1280, &input, &mut a);
     scalar::global_avg_pool(49, 1280, &input, &mut b);
     assert_eq!(a, b);
 }

@@ -12,6 +12,7 @@
 //! [`QUERY_BLOCK`] queries at a time: the block's scores as a register-tiled product with the
 //! transposed keys, one softmax pass, and probabilities times v as a second tiled product.
 
+use crate::isa::Level;
 use crate::Isa;
 use std::ops::Range;
 
@@ -851,19 +852,19 @@ pub fn attend_isa(
     rows: Range<usize>,
 ) {
     check(n, d, heads, qkv, out, &rows);
-    let isa = isa.min(Isa::detect());
+    let isa = isa.intersect(Isa::detect());
     if isa > Isa::Scalar {
         assert!(scratch.len() >= scratch_len(n, d, heads), "attention: scratch too short");
     }
-    match isa {
-        Isa::Scalar => attend_reference(n, d, heads, qkv, out, rows),
-        Isa::Wide => attend_blocked::<Unfused>(n, d, heads, qkv, scratch, out, rows),
+    match isa.level() {
+        Level::Scalar => attend_reference(n, d, heads, qkv, out, rows),
+        Level::Wide => attend_blocked::<Unfused>(n, d, heads, qkv, scratch, out, rows),
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Isa::detect() reported AVX2 and FMA (the capped level is at least Avx2).
-        Isa::Avx2 => unsafe { x86::attend_avx2(n, d, heads, qkv, scratch, out, rows) },
+        Level::Avx2 => unsafe { x86::attend_avx2(n, d, heads, qkv, scratch, out, rows) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Isa::detect() reported AVX-512 F with FMA (the capped level is Avx512).
-        Isa::Avx512 => unsafe { x86::attend_avx512(n, d, heads, qkv, scratch, out, rows) },
+        Level::Avx512 => unsafe { x86::attend_avx512(n, d, heads, qkv, scratch, out, rows) },
         #[cfg(not(target_arch = "x86_64"))]
         _ => attend_blocked::<Unfused>(n, d, heads, qkv, scratch, out, rows),
     }
@@ -923,7 +924,7 @@ mod tests {
             if !isa.is_supported() {
                 continue;
             }
-            ran.push(VARIANT_NAMES[isa as usize]);
+            ran.push(VARIANT_NAMES[isa.level() as usize]);
             for &(n, d, heads) in &[
                 (1, 8, 2),
                 (3, 12, 1),
@@ -952,7 +953,10 @@ mod tests {
                 }
             }
         }
-        assert!(ran.contains(&VARIANT_NAMES[Isa::detect() as usize]), "the detected ISA's variant must run");
+        assert!(
+            ran.contains(&VARIANT_NAMES[Isa::detect().level() as usize]),
+            "the detected ISA's variant must run"
+        );
         println!("attention variants exercised: {ran:?}");
     }
 

@@ -250,21 +250,21 @@ pub fn layer_norm_isa(
     eps: f32,
     out: &mut [f32],
 ) {
-    use crate::Isa;
+    use crate::{isa::Level, Isa};
     assert!(x.len() >= rows * c && out.len() >= rows * c, "layer_norm: slice too short");
     assert!(gamma.len() >= c && beta.len() >= c, "layer_norm: parameters too short");
     if c == 0 {
         return;
     }
-    match isa.min(Isa::detect()) {
-        Isa::Scalar => layer_norm(rows, c, x, gamma, beta, eps, out),
-        Isa::Wide => layer_norm_lanes(rows, c, x, gamma, beta, eps, out),
+    match isa.intersect(Isa::detect()).level() {
+        Level::Scalar => layer_norm(rows, c, x, gamma, beta, eps, out),
+        Level::Wide => layer_norm_lanes(rows, c, x, gamma, beta, eps, out),
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Isa::detect() reported AVX2 and FMA.
-        Isa::Avx2 => unsafe { layer_norm_avx2(rows, c, x, gamma, beta, eps, out) },
+        Level::Avx2 => unsafe { layer_norm_avx2(rows, c, x, gamma, beta, eps, out) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Isa::detect() reported AVX-512 F with FMA.
-        Isa::Avx512 => unsafe { layer_norm_avx512(rows, c, x, gamma, beta, eps, out) },
+        Level::Avx512 => unsafe { layer_norm_avx512(rows, c, x, gamma, beta, eps, out) },
         #[cfg(not(target_arch = "x86_64"))]
         _ => layer_norm_lanes(rows, c, x, gamma, beta, eps, out),
     }

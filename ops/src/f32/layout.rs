@@ -8,6 +8,7 @@
 //! the (auto-vectorised) loop; inside MobileNetV2 runs, data cold, 34 us against 47 us for the
 //! loop with an earlier version of this kernel (it is bound by memory: 1.2 MB moved).
 
+use crate::isa::Level;
 use crate::Isa;
 
 #[cfg(target_arch = "x86_64")]
@@ -30,9 +31,9 @@ pub fn rgb_planes_to_pixels(r: &[f32], g: &[f32], b: &[f32], out: &mut [f32]) {
 /// As [`rgb_planes_to_pixels`].
 pub fn rgb_planes_to_pixels_isa(isa: Isa, r: &[f32], g: &[f32], b: &[f32], out: &mut [f32]) {
     check(r, g, b, out);
-    match isa.min(Isa::detect()) {
+    match isa.intersect(Isa::detect()).level() {
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => {
+        Level::Avx512 => {
             let full = r.len() / 16 * 16;
             // SAFETY: Isa::detect() reported AVX-512F; check() proved the lengths, and the
             // kernel touches the first `full` pixels only.

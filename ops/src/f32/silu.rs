@@ -5,6 +5,7 @@
 //! has one SiLU ([`silu`] for `Scalar`, the polynomial [`silu_wide`] for `Wide`, the AVX2 and
 //! AVX-512 vector functions below), so a fused epilogue and a separate pass give the same bits.
 
+use crate::isa::Level;
 use crate::Isa;
 
 /// Replaces every `x` by `x / (1 + exp(-x))`. NaN propagates; `-inf` gives `-0`, `+inf` gives `+inf`.
@@ -210,15 +211,15 @@ unsafe fn silu_avx512(x: &mut [f32]) {
 /// `x < -88` and `-inf` give about `-5.3e-37` instead of values in `(-5.3e-37, 0]`, see
 /// `silu512`).
 pub fn silu_inplace_isa(isa: Isa, x: &mut [f32]) {
-    match isa.min(Isa::detect()) {
-        Isa::Scalar => silu_inplace(x),
-        Isa::Wide => silu_blocked(x),
+    match isa.intersect(Isa::detect()).level() {
+        Level::Scalar => silu_inplace(x),
+        Level::Wide => silu_blocked(x),
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Isa::detect() reported AVX2 and FMA.
-        Isa::Avx2 => unsafe { silu_avx2(x) },
+        Level::Avx2 => unsafe { silu_avx2(x) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Isa::detect() reported AVX-512 F with FMA.
-        Isa::Avx512 => unsafe { silu_avx512(x) },
+        Level::Avx512 => unsafe { silu_avx512(x) },
         #[cfg(not(target_arch = "x86_64"))]
         _ => silu_blocked(x),
     }

@@ -63,7 +63,7 @@ impl Lut8 {
     pub fn apply_isa(&self, isa: Isa, x: &[i8], out: &mut [i8]) {
         assert_eq!(x.len(), out.len(), "Lut8::apply: length mismatch");
         #[cfg(target_arch = "x86_64")]
-        if isa >= Isa::Avx512 && Isa::Avx512.is_supported() && std::is_x86_feature_detected!("avx512vbmi") {
+        if isa.intersect(Isa::detect()) >= Isa::Avx512.with(crate::isa::Feature::Avx512Vbmi) {
             // SAFETY: AVX-512 BW and VBMI are supported; the lengths agree.
             return unsafe { self.apply_vbmi(x, out) };
         }

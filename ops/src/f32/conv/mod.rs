@@ -44,6 +44,7 @@
 //! im2col path also adds `0 * w` for padding taps, the same for every split; see [`im2col`]).
 
 use crate::f32::gemm::PackedB;
+use crate::isa::Level;
 use crate::{Activation, Isa, Pad4};
 use std::ops::Range;
 
@@ -112,16 +113,16 @@ pub static VARIANTS: &[ConvVariant] = &[
 /// The variant [`PackedConv::pack`] picks for `cout` output channels and `k = cin_g * kh * kw`
 /// under `isa` (which the CPU must support); see "Choice of kernel" in the module docs.
 pub fn choose(isa: Isa, cout: usize, k: usize) -> &'static ConvVariant {
-    match isa {
-        Isa::Scalar => &scalar::VARIANT,
-        Isa::Wide => &im2col::VARIANT_WIDE,
-        Isa::Avx2 if k >= 128 => &im2col::VARIANT_AVX2,
-        Isa::Avx2 => &avx2::VARIANT,
-        Isa::Avx512 if k >= 128 || (k >= 64 && !cout.is_multiple_of(32) && cout > 16) => {
+    match isa.level() {
+        Level::Scalar => &scalar::VARIANT,
+        Level::Wide => &im2col::VARIANT_WIDE,
+        Level::Avx2 if k >= 128 => &im2col::VARIANT_AVX2,
+        Level::Avx2 => &avx2::VARIANT,
+        Level::Avx512 if k >= 128 || (k >= 64 && !cout.is_multiple_of(32) && cout > 16) => {
             &im2col::VARIANT_AVX512
         }
-        Isa::Avx512 if cout <= 16 => &avx2::VARIANT,
-        Isa::Avx512 => &avx512::VARIANT,
+        Level::Avx512 if cout <= 16 => &avx2::VARIANT,
+        Level::Avx512 => &avx512::VARIANT,
     }
 }
 
@@ -191,7 +192,7 @@ impl PackedConv {
     /// # Panics
     /// If `w.len() != cout * cin_g * kh * kw` (a planner bug).
     pub fn pack(isa: Isa, cout: usize, cin_g: usize, kh: usize, kw: usize, w: &[f32]) -> PackedConv {
-        let isa = isa.min(Isa::detect());
+        let isa = isa.intersect(Isa::detect());
         PackedConv::pack_variant(choose(isa, cout, cin_g * kh * kw), cout, cin_g, kh, kw, w)
             .expect("the default variant is supported")
     }

@@ -16,6 +16,7 @@
 //! operations whether the pixel is on the border or inside, so any split of the output rows
 //! gives bit-identical results.
 
+use crate::isa::Level;
 use crate::{Activation, Isa, Pad4};
 use std::ops::Range;
 
@@ -59,11 +60,11 @@ impl DwVariant {
 pub static VARIANTS: &[DwVariant] = &[scalar::VARIANT, wide::VARIANT, avx2::VARIANT, avx512::VARIANT];
 
 fn default_variant(isa: Isa) -> &'static DwVariant {
-    match isa {
-        Isa::Scalar => &VARIANTS[0],
-        Isa::Wide => &VARIANTS[1],
-        Isa::Avx2 => &VARIANTS[2],
-        Isa::Avx512 => &VARIANTS[3],
+    match isa.level() {
+        Level::Scalar => &VARIANTS[0],
+        Level::Wide => &VARIANTS[1],
+        Level::Avx2 => &VARIANTS[2],
+        Level::Avx512 => &VARIANTS[3],
     }
 }
 
@@ -117,7 +118,7 @@ impl PackedDw {
     /// # Panics
     /// If `w.len() != c * kh * kw` (a planner bug).
     pub fn pack(isa: Isa, c: usize, kh: usize, kw: usize, w: &[f32]) -> PackedDw {
-        let isa = isa.min(Isa::detect());
+        let isa = isa.intersect(Isa::detect());
         PackedDw::pack_variant(default_variant(isa), c, kh, kw, w).expect("the default variant is supported")
     }
 

@@ -27,6 +27,7 @@
 //! `+ residual`, clamp), whatever tile or edge path covers it. Results are therefore
 //! bit-identical however the caller splits the rows of `A`/`C` into chunks.
 
+use crate::isa::Level;
 use crate::{Activation, Isa};
 use std::marker::PhantomData;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -106,11 +107,11 @@ pub static VARIANTS: &[GemmVariant] =
 
 /// The variant [`PackedB::pack`] picks for each ISA level (the fastest measured one).
 fn default_variant(isa: Isa) -> &'static GemmVariant {
-    match isa {
-        Isa::Scalar => &VARIANTS[0],
-        Isa::Wide => &VARIANTS[1],
-        Isa::Avx2 => &VARIANTS[2],
-        Isa::Avx512 => &VARIANTS[4],
+    match isa.level() {
+        Level::Scalar => &VARIANTS[0],
+        Level::Wide => &VARIANTS[1],
+        Level::Avx2 => &VARIANTS[2],
+        Level::Avx512 => &VARIANTS[4],
     }
 }
 
@@ -161,7 +162,7 @@ impl PackedB {
     /// # Panics
     /// If `b.len() != k * n` (a planner bug, never user input).
     pub fn pack(isa: Isa, k: usize, n: usize, b: &[f32]) -> PackedB {
-        let isa = isa.min(Isa::detect());
+        let isa = isa.intersect(Isa::detect());
         PackedB::pack_variant(default_variant(isa), k, n, b).expect("the default variant is supported")
     }
 

@@ -39,22 +39,22 @@ impl PoolVariant {
 /// All global-average-pool variants, reference first.
 pub static VARIANTS: &[PoolVariant] = &[scalar::VARIANT, wide::VARIANT, avx2::VARIANT, avx512::VARIANT];
 
-/// The fastest variant this CPU supports, chosen once.
-fn best() -> &'static PoolVariant {
-    static BEST: std::sync::OnceLock<&'static PoolVariant> = std::sync::OnceLock::new();
-    BEST.get_or_init(|| VARIANTS.iter().rev().find(|v| v.is_supported()).expect("scalar is always supported"))
+/// The fastest variant within the cap `isa` that this CPU supports.
+pub fn best(isa: Isa) -> &'static PoolVariant {
+    let cap = isa.intersect(Isa::detect());
+    VARIANTS.iter().rev().find(|v| v.isa <= cap).unwrap_or(&VARIANTS[0])
 }
 
 /// Global average pooling of one NHWC image: `out[ch] = mean over pixels of input[.., ch]`,
-/// with the best variant for this CPU.
+/// with the best variant under the cap `isa`.
 ///
 /// Sums in f32 in pixel order, then multiplies by `1 / hw` (as PyTorch's CPU mean does for
 /// contiguous reductions up to rounding).
 ///
 /// # Panics
 /// If `input.len() < hw * c` or `out.len() < c` (planner bugs).
-pub fn global_avg_pool(hw: usize, c: usize, input: &[f32], out: &mut [f32]) {
-    global_avg_pool_variant(best(), hw, c, input, out).expect("best() is supported");
+pub fn global_avg_pool(isa: Isa, hw: usize, c: usize, input: &[f32], out: &mut [f32]) {
+    global_avg_pool_variant(best(isa), hw, c, input, out).expect("best() is supported");
 }
 
 /// [`global_avg_pool`] with an explicit variant; `None` (nothing written) when this CPU cannot

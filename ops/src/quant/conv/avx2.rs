@@ -18,14 +18,8 @@ use crate::quant::dwconv::vreq::Req256;
 use std::arch::x86_64::*;
 
 /// `i8_conv_c8k2_avx2`.
-pub(super) const VARIANT: QConvVariant = QConvVariant {
-    name: "i8_conv_c8k2_avx2",
-    isa: Isa::Avx2,
-    lanes: L,
-    kgroup: 2,
-    extra: crate::quant::dwconv::always,
-    run,
-};
+pub(super) const VARIANT: QConvVariant =
+    QConvVariant { name: "i8_conv_c8k2_avx2", isa: Isa::Avx2, lanes: L, kgroup: 2, run };
 
 const L: usize = 8;
 /// Stack patch buffer (int16 values): `P` pixels of `ceil(K / 2) · 2` values each.

@@ -23,7 +23,7 @@ use std::arch::x86_64::*;
 
 /// `i8_conv_c16k4_avx512vnni`.
 pub(super) const VARIANT: QConvVariant =
-    QConvVariant { name: "i8_conv_c16k4_avx512vnni", isa: Isa::Avx512, lanes: L, kgroup: 4, extra, run };
+    QConvVariant { name: "i8_conv_c16k4_avx512vnni", isa: REQUIRES, lanes: L, kgroup: 4, run };
 
 const L: usize = 16;
 /// Stack patch buffer (bytes): `P` pixels of `ceil(K / 4) · 4` bytes each.
@@ -33,16 +33,8 @@ const MAXP: usize = 4;
 /// Output blocks whose requantisation is prepared once per call.
 const CACHED: usize = 8;
 
-fn extra() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512vnni") && std::is_x86_feature_detected!("avx512vbmi")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
+/// AVX-512 with VNNI and VBMI.
+const REQUIRES: Isa = Isa::Avx512.with(crate::isa::Feature::Avx512Vnni).with(crate::isa::Feature::Avx512Vbmi);
 
 /// # Safety
 /// See [`super::QConvFn`]; the CPU supports AVX-512 F/BW/VL, VNNI and VBMI.

@@ -33,13 +33,12 @@ pub mod scalar;
 pub struct QConvVariant {
     /// Kernel name, e.g. `i8_conv_c16k4_avx512vnni`.
     pub name: &'static str,
-    /// Instruction-set level the kernel needs (see also [`QConvVariant::is_supported`]).
+    /// Features the kernel needs (see also [`QConvVariant::is_supported`]).
     pub isa: Isa,
     /// Output channels per weight block (1 for the reference).
     pub lanes: usize,
     /// Reduction values per multiply-add (1 for the reference).
     pub kgroup: usize,
-    extra: fn() -> bool,
     run: QConvFn,
 }
 
@@ -50,9 +49,9 @@ pub struct QConvVariant {
 type QConvFn = unsafe fn(&ConvShape, &[i8], i32, &PackedQConv, &[i32], &Requant, &mut [i8], Range<usize>);
 
 impl QConvVariant {
-    /// True when this CPU can run the variant (ISA level plus any extra features, e.g. VNNI).
+    /// True when this CPU can run the variant (every feature of its set).
     pub fn is_supported(&self) -> bool {
-        self.isa.is_supported() && (self.extra)()
+        self.isa.is_supported()
     }
 
     fn packed_len(&self, cout: usize, k: usize) -> usize {

@@ -8,14 +8,8 @@ use std::ops::Range;
 
 /// The reference: one output channel at a time, `acc += (x − zp_in) · w` over the in-bounds
 /// taps in `(ky, kx, ci)` order.
-pub(super) const VARIANT: QConvVariant = QConvVariant {
-    name: "i8_conv_c1_scalar",
-    isa: Isa::Scalar,
-    lanes: 1,
-    kgroup: 1,
-    extra: crate::quant::dwconv::always,
-    run: qconv,
-};
+pub(super) const VARIANT: QConvVariant =
+    QConvVariant { name: "i8_conv_c1_scalar", isa: Isa::Scalar, lanes: 1, kgroup: 1, run: qconv };
 
 /// Reference; see [`super::qconv`] (which checks the arguments). Works on any variant's
 /// packed layout.

@@ -9,7 +9,7 @@
 //! go in blocks sharing column vectors (4 at 3x3 stride 1, 2 otherwise); requantisation is
 //! vectorised ([`Req256`]). Channel tails (fewer than 8 left) go through a small stack copy.
 
-use super::{always, PackedQDw, QDwVariant};
+use super::{PackedQDw, QDwVariant};
 use crate::f32::dwconv::DwShape;
 use crate::quant::Requant;
 use crate::Isa;
@@ -22,7 +22,7 @@ use std::arch::x86_64::*;
 
 /// `i8_dwconv_c8r2_avx2`.
 pub(super) const VARIANT: QDwVariant =
-    QDwVariant { name: "i8_dwconv_c8r2_avx2", isa: Isa::Avx2, lanes: L, rgroup: 2, extra: always, run };
+    QDwVariant { name: "i8_dwconv_c8r2_avx2", isa: Isa::Avx2, lanes: L, rgroup: 2, run };
 
 const L: usize = 8;
 /// Largest kernel height handled (taller kernels run the reference loop).

@@ -29,7 +29,7 @@ use std::arch::x86_64::*;
 
 /// `i8_dwconv_c16r4_avx512vnni`.
 pub(super) const VARIANT: QDwVariant =
-    QDwVariant { name: "i8_dwconv_c16r4_avx512vnni", isa: Isa::Avx512, lanes: L, rgroup: 4, extra, run };
+    QDwVariant { name: "i8_dwconv_c16r4_avx512vnni", isa: REQUIRES, lanes: L, rgroup: 4, run };
 
 #[cfg(target_arch = "x86_64")]
 mod k3;
@@ -67,18 +67,11 @@ const MAX_COLS: usize = 16;
 /// Room for the fixed kernels' weight vectors (`KW · ceil(KH / 4)`).
 const MAX_W: usize = 10;
 
-fn extra() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512vnni")
-            && std::is_x86_feature_detected!("avx512vbmi")
-            && std::is_x86_feature_detected!("avx512ifma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
+/// AVX-512 with VNNI, VBMI and IFMA.
+const REQUIRES: Isa = Isa::Avx512
+    .with(crate::isa::Feature::Avx512Vnni)
+    .with(crate::isa::Feature::Avx512Vbmi)
+    .with(crate::isa::Feature::Avx512Ifma);
 
 /// The general path (any kernel and stride).
 ///

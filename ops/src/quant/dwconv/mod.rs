@@ -35,13 +35,12 @@ pub(crate) mod vreq;
 pub struct QDwVariant {
     /// Kernel name, e.g. `i8_dwconv_c16r4_avx512vnni`.
     pub name: &'static str,
-    /// Instruction-set level the kernel needs (see also [`QDwVariant::is_supported`]).
+    /// Features the kernel needs (see also [`QDwVariant::is_supported`]).
     pub isa: Isa,
     /// Channels per vector (1 for the scalar reference).
     pub lanes: usize,
     /// Kernel rows combined per multiply-add (1 for the scalar reference).
     pub rgroup: usize,
-    extra: fn() -> bool,
     run: QDwFn,
 }
 
@@ -53,18 +52,14 @@ pub struct QDwVariant {
 type QDwFn = unsafe fn(&DwShape, &[i8], i32, &PackedQDw, &[i32], &Requant, &mut [i8], Range<usize>);
 
 impl QDwVariant {
-    /// True when this CPU can run the variant (ISA level plus any extra features, e.g. VNNI).
+    /// True when this CPU can run the variant (every feature of its set).
     pub fn is_supported(&self) -> bool {
-        self.isa.is_supported() && (self.extra)()
+        self.isa.is_supported()
     }
 
     fn packed_len(&self, c: usize, kh: usize, kw: usize) -> usize {
         c.div_ceil(self.lanes) * self.lanes * kw * kh.div_ceil(self.rgroup) * self.rgroup
     }
-}
-
-pub(crate) fn always() -> bool {
-    true
 }
 
 /// All int8 depthwise variants, reference first. Tests and benches iterate this list.

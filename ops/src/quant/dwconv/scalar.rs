@@ -1,20 +1,14 @@
 //! Reference int8 depthwise convolution: plain loops.
 
-use super::{always, PackedQDw, QDwVariant};
+use super::{PackedQDw, QDwVariant};
 use crate::f32::dwconv::DwShape;
 use crate::quant::Requant;
 use crate::Isa;
 use std::ops::Range;
 
 /// The reference: one channel at a time, `acc += (x − zp_in) · w` over the in-bounds taps.
-pub(super) const VARIANT: QDwVariant = QDwVariant {
-    name: "i8_dwconv_c1_scalar",
-    isa: Isa::Scalar,
-    lanes: 1,
-    rgroup: 1,
-    extra: always,
-    run: qdwconv,
-};
+pub(super) const VARIANT: QDwVariant =
+    QDwVariant { name: "i8_dwconv_c1_scalar", isa: Isa::Scalar, lanes: 1, rgroup: 1, run: qdwconv };
 
 /// Reference; see [`super::qdwconv`] (which checks the arguments; this function indexes
 /// slices and panics on the same inconsistencies). Works on any variant's packed layout.

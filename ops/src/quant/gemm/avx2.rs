@@ -37,16 +37,12 @@ pub(super) const VARIANT_AVX2: QGemmVariant = QGemmVariant {
 /// without AVX-512 VNNI; 6x16 and 12x8 tiles.
 pub(super) const VARIANT_AVXVNNI: QGemmVariant = QGemmVariant {
     name: "i8_gemm_6x16c4_avxvnni",
-    isa: Isa::Avx2,
+    isa: Isa::Avx2.with(crate::isa::Feature::AvxVnni),
     mr: 6,
     nr: 16,
-    extra: has_avxvnni,
+    extra: super::always,
     imp: super::Impl::Simd(&SIMD_AVXVNNI),
 };
-
-fn has_avxvnni() -> bool {
-    std::is_x86_feature_detected!("avxvnni")
-}
 
 const SIMD_AVX2: Simd = Simd {
     layout: Layout::I16Pair,

@@ -24,15 +24,15 @@ use std::arch::x86_64::*;
 /// `i8_gemm_6x64c4_avx512vnni`, the default on CPUs with AVX-512 VNNI.
 pub(super) const VARIANT: QGemmVariant = QGemmVariant {
     name: "i8_gemm_6x64c4_avx512vnni",
-    isa: Isa::Avx512,
+    isa: Isa::Avx512.with(crate::isa::Feature::Avx512Vnni),
     mr: 6,
     nr: 64,
-    extra: has_vnni,
+    extra: super::always,
     imp: super::Impl::Simd(&SIMD),
 };
 
 fn has_vnni() -> bool {
-    std::is_x86_feature_detected!("avx512vnni")
+    Isa::detect().has(crate::isa::Feature::Avx512Vnni)
 }
 
 const SIMD: Simd = Simd { layout: Layout::Vnni, lanes: 16, max_nv: 4, panel, rowsums, widen: None, pad: 0 };

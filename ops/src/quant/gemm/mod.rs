@@ -144,7 +144,7 @@ const AMX_BY_DEFAULT: bool = false;
 /// of [`VARIANTS`] whose level is at most `isa` and that this CPU runs (AVX-512 VNNI where
 /// available; AMX only with [`AMX_BY_DEFAULT`]).
 fn best_variant(isa: Isa) -> &'static QGemmVariant {
-    let cap = isa.min(Isa::detect());
+    let cap = isa.intersect(Isa::detect());
     VARIANTS
         .iter()
         .rev()

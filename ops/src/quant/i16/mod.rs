@@ -115,18 +115,16 @@ type DequantFn = unsafe fn(&[i16], QuantParams, &mut [f32]);
 impl Q16Variant {
     /// True when this CPU can run the variant.
     pub fn is_supported(&self) -> bool {
-        self.isa.is_supported() && (!self.vnni || has_vnni())
+        self.requires().is_supported()
     }
-}
 
-fn has_vnni() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512vnni")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+    /// The feature set the variant needs: its level, plus AVX-512 VNNI where `vnni`.
+    pub fn requires(&self) -> Isa {
+        if self.vnni {
+            self.isa.with(crate::isa::Feature::Avx512Vnni)
+        } else {
+            self.isa
+        }
     }
 }
 
@@ -167,7 +165,7 @@ pub static CONVERT_VARIANTS: &[Q16Variant] = &[
 
 /// The best supported variant of `list` whose ISA is at most `isa` (the last such entry).
 fn best(list: &'static [Q16Variant], isa: Isa) -> &'static Q16Variant {
-    list.iter().rev().find(|v| v.isa <= isa && v.is_supported()).unwrap_or(&list[0])
+    list.iter().rev().find(|v| v.requires() <= isa && v.is_supported()).unwrap_or(&list[0])
 }
 
 /// Looks a variant up by name in all lists.
