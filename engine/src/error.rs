@@ -6,6 +6,7 @@ use std::fmt;
 
 /// One problem found while matching a weight file against an architecture.
 #[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
 pub enum TensorProblem {
     /// The architecture needs this tensor and the file lacks it.
     Missing {
@@ -66,8 +67,10 @@ impl fmt::Display for TensorProblem {
     }
 }
 
-/// Everything that can go wrong in the engine. `Display` is one line naming the problem.
+/// Everything that can go wrong in the engine. `Display` is one line naming the problem;
+/// [`Error::code`] is a stable number per variant (the C API returns it).
 #[derive(Debug)]
+#[non_exhaustive]
 pub enum Error {
     /// The weight or tensor file is malformed or unreadable.
     WeightFile(WeightFileError),
@@ -117,6 +120,73 @@ pub enum Error {
         /// Flat index of the first non-finite output.
         index: usize,
     },
+    /// A plan for this input would need more memory than the session's limit allows.
+    MemoryLimit {
+        /// What needs the memory (`activation arena`, `state`).
+        what: &'static str,
+        /// Bytes it would need (saturated at `u64::MAX`).
+        needed: u64,
+        /// The limit in bytes.
+        limit: u64,
+    },
+    /// A named input, output, state slot or node that the graph does not have.
+    UnknownName {
+        /// What kind of name (`input`, `output`, `state`, `node`).
+        kind: &'static str,
+        /// The name asked for.
+        name: String,
+        /// Names that exist.
+        known: Vec<String>,
+    },
+    /// A fault inside the engine (a broken invariant), not caused by the input: please report it.
+    Internal {
+        /// Where and what.
+        what: String,
+    },
+}
+
+/// Stable numeric codes of [`Error`] variants, shared with the C API. Values never change
+/// meaning; new variants get new numbers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(i32)]
+#[non_exhaustive]
+pub enum ErrorCode {
+    /// A configuration value (metadata or option) is invalid, or no architecture is known.
+    BadConfig = 2,
+    /// The weight file is malformed, unreadable or does not match the architecture.
+    BadWeights = 3,
+    /// The input (tensor or image) is unusable: wrong shape, non-finite, undecodable.
+    BadInput = 4,
+    /// The computation produced non-finite values.
+    NonFiniteOutput = 5,
+    /// The plan would exceed the memory limit.
+    MemoryLimit = 6,
+    /// A name that the graph does not have.
+    UnknownName = 7,
+    /// An internal fault.
+    Internal = 99,
+}
+
+impl Error {
+    /// The stable code of this error's kind.
+    pub fn code(&self) -> ErrorCode {
+        match self {
+            Error::WeightFile(_) | Error::WeightMismatch { .. } => ErrorCode::BadWeights,
+            Error::Image(_) | Error::InputShape { .. } | Error::NonFiniteInput { .. } => ErrorCode::BadInput,
+            Error::UnknownArch { .. } | Error::MissingArch | Error::InvalidConfig { .. } => {
+                ErrorCode::BadConfig
+            }
+            Error::NonFiniteOutput { .. } => ErrorCode::NonFiniteOutput,
+            Error::MemoryLimit { .. } => ErrorCode::MemoryLimit,
+            Error::UnknownName { .. } => ErrorCode::UnknownName,
+            Error::Internal { .. } => ErrorCode::Internal,
+        }
+    }
+
+    /// An [`Error::Internal`] naming `what`.
+    pub fn internal(what: impl Into<String>) -> Error {
+        Error::Internal { what: what.into() }
+    }
 }
 
 impl fmt::Display for Error {
@@ -155,6 +225,16 @@ impl fmt::Display for Error {
             Error::NonFiniteOutput { index } => {
                 write!(f, "output element {index} is not finite: refusing to report a class")
             }
+            Error::MemoryLimit { what, needed, limit } => write!(
+                f,
+                "the {what} would need {} MiB, over the memory limit of {} MiB (raise it, or use a smaller input)",
+                needed.div_ceil(1 << 20),
+                limit / (1 << 20)
+            ),
+            Error::UnknownName { kind, name, known } => {
+                write!(f, "no {kind} named {name:?} (known: {})", known.join(", "))
+            }
+            Error::Internal { what } => write!(f, "internal error (please report): {what}"),
         }
     }
 }

@@ -14,7 +14,7 @@ pub mod tensor;
 pub mod weight_file;
 pub mod weights;
 
-pub use error::{Error, TensorProblem};
+pub use error::{Error, ErrorCode, TensorProblem};
 pub use model::{LayerRow, Model, ModelInfo};
 pub use session::{NonFinitePolicy, ProfileRow, Session, SessionOptions};
 pub use tensor::Tensor;

@@ -377,6 +377,7 @@ fn expected_rgb_len(width: u32, height: u32) -> Result<usize, ImageError> {
 /// Everything that can go wrong reading or preprocessing an image. `Display` is one line naming
 /// the file, dimensions or format involved.
 #[derive(Debug)]
+#[non_exhaustive]
 pub enum ImageError {
     /// The file could not be read.
     Io {

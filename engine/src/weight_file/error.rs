@@ -13,6 +13,7 @@ const SHOWN_CHARS: usize = 80;
 /// in [`InvalidUtf8`](Self::InvalidUtf8) and [`InvalidHeader`](Self::InvalidHeader) count from
 /// the first byte of the JSON header (file offset 8).
 #[derive(Debug)]
+#[non_exhaustive]
 pub enum WeightFileError {
     /// An I/O operation on `path` failed.
     Io {
