@@ -41,9 +41,9 @@ fn replace(entries: &mut [Entry], name: &str, f: impl FnOnce(&mut Entry)) {
 #[test]
 fn valid_synthetic_file_builds_with_2_228_996_params() {
     let m = build_entries(&mobilenetv2_entries(), &[ARCH]).unwrap();
-    assert_eq!(m.info.params, 2_228_996);
-    assert_eq!(m.info.params + m.info.bn_running_stats, 2_263_108);
-    assert_eq!(m.info.classes, ["LG", "LG-IS", "IS", "IS-LG"]);
+    assert_eq!(m.info().params, 2_228_996);
+    assert_eq!(m.info().params + m.info().bn_running_stats, 2_263_108);
+    assert_eq!(m.info().classes, ["LG", "LG-IS", "IS", "IS-LG"]);
     assert_eq!(m.plan(1, 224, 224).unwrap().macs(), 299_499_392);
 }
 
@@ -244,5 +244,5 @@ fn seven_class_head_is_read_from_the_shape() {
     });
     let m = build_entries(&e, &[ARCH]).unwrap();
     assert_eq!(m.num_classes(), 7);
-    assert_eq!(m.info.classes[6], "class6");
+    assert_eq!(m.info().classes[6], "class6");
 }

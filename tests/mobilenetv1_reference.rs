@@ -61,7 +61,7 @@ fn check_case(case: &str, weights: &str, isa: Isa) -> f32 {
     let file = WeightFile::read(&dir.join(weights).join("weights.safetensors")).unwrap();
     let model: Arc<Model> =
         Arc::new(build(None, &file, &BuildOptions { isa, record_layers: false }).unwrap());
-    assert_eq!(model.info.arch, "mobilenetv1_025");
+    assert_eq!(model.info().arch, "mobilenetv1_025");
     let io = WeightFile::read(&dir.join(case).join("io.safetensors")).unwrap();
     let input = io.get("input").unwrap();
     let x = Tensor::new(input.shape.clone(), input.to_f32().unwrap()).unwrap();
@@ -126,11 +126,11 @@ fn mobilenetv1_matches_pytorch_with_every_supported_isa() {
 fn full_size_model_reports_the_published_counts() {
     let file = WeightFile::read(&fixtures().join("mnv1_timm_w025_96_f16/weights.safetensors")).unwrap();
     let model = build(None, &file, &BuildOptions::default()).unwrap();
-    assert_eq!(model.info.params, 214_100);
-    assert_eq!(model.info.params + model.info.bn_running_stats, 219_572);
-    assert_eq!(model.info.default_input, (96, 96));
-    assert_eq!(model.info.bn_eps, 1e-5);
-    assert_eq!(model.info.classes, ["LG", "LG-IS", "IS", "IS-LG"]);
+    assert_eq!(model.info().params, 214_100);
+    assert_eq!(model.info().params + model.info().bn_running_stats, 219_572);
+    assert_eq!(model.info().default_input, (96, 96));
+    assert_eq!(model.info().bn_eps, 1e-5);
+    assert_eq!(model.info().classes, ["LG", "LG-IS", "IS", "IS-LG"]);
     assert_eq!(model.plan(1, 96, 96).unwrap().macs(), 7_490_176);
     assert_eq!(model.plan(1, 224, 224).unwrap().macs(), 40_775_296);
 }
@@ -190,19 +190,19 @@ fn f32_entry(name: &str, shape: &[usize], seed: u64) -> Entry {
 #[test]
 fn synthetic_files_of_other_widths_and_heads_load() {
     let m = build_entries(&entries(0.25, 4), &[ARCH]).unwrap();
-    assert_eq!((m.info.params, m.info.bn_running_stats), (214_100, 5_472));
+    assert_eq!((m.info().params, m.info().bn_running_stats), (214_100, 5_472));
     assert_eq!(m.plan(1, 96, 96).unwrap().macs(), 7_490_176);
     // ARCHITECTURES.md §1: α = 0.5 → 831,588 Keras-style total; 1.0 with 1000 classes →
     // 4,231,976 PyTorch params.
     let m = build_entries(&entries(0.5, 4), &[ARCH]).unwrap();
-    assert_eq!(m.info.params + m.info.bn_running_stats, 831_588);
+    assert_eq!(m.info().params + m.info().bn_running_stats, 831_588);
     let m = build_entries(&entries(1.0, 1000), &[ARCH]).unwrap();
-    assert_eq!(m.info.params, 4_231_976);
-    assert_eq!(m.info.classes.len(), 1000);
-    assert_eq!(m.info.classes[999], "class999");
+    assert_eq!(m.info().params, 4_231_976);
+    assert_eq!(m.info().classes.len(), 1000);
+    assert_eq!(m.info().classes[999], "class999");
     let m = build_entries(&entries(0.25, 3), &[ARCH, ("classes", "a,b,c"), ("preprocess", "keras")]).unwrap();
-    assert_eq!(m.info.classes, ["a", "b", "c"]);
-    assert_eq!(m.info.normalization.name(), "keras");
+    assert_eq!(m.info().classes, ["a", "b", "c"]);
+    assert_eq!(m.info().normalization.name(), "keras");
 }
 
 #[test]

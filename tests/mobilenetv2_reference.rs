@@ -128,7 +128,7 @@ fn mobilenetv2_matches_pytorch_with_every_supported_isa() {
 fn full_size_model_reports_the_published_counts() {
     let file = WeightFile::read(&fixtures().join("mnv2_timm_w100_224_f16/weights.safetensors")).unwrap();
     let model = build(None, &file, &BuildOptions::default()).unwrap();
-    assert_eq!(model.info.params, 2_228_996);
-    assert_eq!(model.info.params + model.info.bn_running_stats, 2_263_108);
+    assert_eq!(model.info().params, 2_228_996);
+    assert_eq!(model.info().params + model.info().bn_running_stats, 2_263_108);
     assert_eq!(model.plan(1, 224, 224).unwrap().macs(), 299_499_392);
 }

@@ -140,18 +140,18 @@ fn mobilevit_matches_timm_with_every_supported_isa() {
 #[test]
 fn parameter_and_mac_counts_match_timm() {
     let xxs = load(Some("mvit_xxs_256_f16"), Isa::detect());
-    assert_eq!(xxs.info.params, 952_308);
-    assert_eq!(xxs.info.params + xxs.info.bn_running_stats, 956_420);
+    assert_eq!(xxs.info().params, 952_308);
+    assert_eq!(xxs.info().params + xxs.info().bn_running_stats, 956_420);
     let p = xxs.plan(1, 256, 256).unwrap();
     assert_eq!((p.macs(), p.attention_macs()), (328_860_928, 78_184_448));
     let p = xxs.plan(1, 224, 224).unwrap();
     assert_eq!((p.macs(), p.attention_macs()), (255_102_208, 46_074_368));
     let xs = load(Some("mvit_xs_64_f16"), Isa::detect());
-    assert_eq!(xs.info.params, 1_934_388);
+    assert_eq!(xs.info().params, 1_934_388);
     let p = xs.plan(1, 256, 256).unwrap();
     assert_eq!((p.macs(), p.attention_macs()), (908_252_672, 117_276_672));
     let s = load(None, Isa::detect());
-    assert_eq!(s.info.params, 4_940_196);
+    assert_eq!(s.info().params, 4_940_196);
     let p = s.plan(1, 256, 256).unwrap();
     assert_eq!((p.macs(), p.attention_macs()), (1_822_558_720, 177_635_328));
 }

@@ -265,7 +265,7 @@ fn denormal_latency_with_and_without_ftz() {
         ("normal weights, denormal input", &normal, &tiny),
         ("25% subnormal weights, denormal input", &denormal, &tiny),
     ];
-    println!("FTZ latency (MobileNetV2-1.0, 1x3x{h}x{w}, 1 thread, {runs} runs, isa {:?}):", normal.isa);
+    println!("FTZ latency (MobileNetV2-1.0, 1x3x{h}x{w}, 1 thread, {runs} runs, isa {:?}):", normal.isa());
     for (name, m, input) in cases {
         for ftz in [true, false] {
             fpenv::set_flush_denormals(ftz);
@@ -449,7 +449,7 @@ fn layer_norm_eps_zero_negative_or_nan_is_rejected_at_load() {
             WeightFile::from_bytes(&serialize(&[], &[("arch", "mobilevit_xxs"), ("ln_eps", eps)])).unwrap();
         match build(None, &file, &BuildOptions::default()) {
             Err(Error::InvalidConfig { key, .. }) => assert_eq!(key, "ln_eps", "{eps:?}"),
-            other => panic!("ln_eps {eps:?}: {:?}", other.map(|m| m.info.arch.clone())),
+            other => panic!("ln_eps {eps:?}: {:?}", other.map(|m| m.info().arch.clone())),
         }
     }
 }
@@ -464,7 +464,7 @@ fn bn_eps_zero_negative_or_nan_is_rejected_at_load() {
         .unwrap();
         match build(None, &file, &BuildOptions::default()) {
             Err(Error::InvalidConfig { key, .. }) => assert_eq!(key, "bn_eps", "{eps:?}"),
-            other => panic!("bn_eps {eps:?}: {:?}", other.map(|m| m.info.arch.clone())),
+            other => panic!("bn_eps {eps:?}: {:?}", other.map(|m| m.info().arch.clone())),
         }
     }
 }

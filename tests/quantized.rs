@@ -55,8 +55,8 @@ fn reference_q(io: &WeightFile) -> Vec<i64> {
 fn check_integer(case: &str, format: QFormat) {
     for isa in isas() {
         let (model, io) = load(case, isa);
-        assert_eq!(model.format, Some(format), "{case}");
-        let q = model.quant.as_ref().expect("integer program");
+        assert_eq!(model.format(), Some(format), "{case}");
+        let q = model.quant().expect("integer program");
         let x = input(&io);
         let expected = io.get("output").unwrap().to_f32().unwrap();
         let expected_q = reference_q(&io);
@@ -94,7 +94,7 @@ fn int16x8_mobilenetv1_is_bit_exact() {
 fn dynamic_int8_mobilenetv1_matches_the_hybrid_reference() {
     for isa in isas() {
         let (model, io) = load("q_mnv1_w025_96_dynamic", isa);
-        assert_eq!(model.format, Some(QFormat::DynamicInt8));
+        assert_eq!(model.format(), Some(QFormat::DynamicInt8));
         let x = input(&io);
         let expected = io.get("output").unwrap().to_f32().unwrap();
         let mut s = model.session(SessionOptions { threads: 2, ..Default::default() }).unwrap();

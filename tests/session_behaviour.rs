@@ -216,11 +216,7 @@ fn fused_blocks_give_the_same_bits_as_layer_by_layer() {
     // The fused plan really fuses (so this test compares two different paths).
     let mut s = m.session(SessionOptions { threads: 1, ..Default::default() }).unwrap();
     let plan = s.prepare(1, 224, 224).unwrap();
-    let fused = plan
-        .steps
-        .iter()
-        .filter(|st| matches!(st.geom, stairnet::engine::plan::StepGeom::FusedIr(_)))
-        .count();
+    let fused = plan.steps().iter().filter(|st| st.is_fused()).count();
     assert_eq!(fused, 17, "MobileNetV2: the stem with block 0, and 16 expand-depthwise-project blocks");
 }
 

@@ -27,7 +27,7 @@ fn input(size: usize) -> Tensor {
 
 fn bench_model(c: &mut Criterion, case: &str, size: usize, variants: &[(usize, bool)]) {
     let model = load(case);
-    let arch = model.info.arch.clone();
+    let arch = model.info().arch.clone();
     let macs = model.plan(1, size, size).unwrap();
     let total = macs.macs() + macs.attention_macs();
     let mut g = c.benchmark_group(format!("model/{arch}"));

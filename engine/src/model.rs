@@ -1,10 +1,14 @@
 //! Models: an immutable graph plus what a user needs to know about it.
 
 use crate::error::Error;
-use crate::graph::{ConvWeights, Graph, Op};
+use crate::graph::Graph;
 use crate::image_input::Normalization;
-use crate::plan::{Plan, Shape};
+use crate::plan::Plan;
+use crate::quant::compile::QModel;
+use crate::quant::QFormat;
 use crate::session::{Session, SessionOptions};
+use crate::shape::Shape;
+use crate::weight_file::WeightFile;
 use stairnet_ops::Isa;
 use std::sync::Arc;
 
@@ -33,18 +37,12 @@ pub struct ModelInfo {
 /// [`Session`].
 #[derive(Clone, Debug)]
 pub struct Model {
-    /// The graph with packed weights.
-    pub graph: Graph,
-    /// Facts about the model.
-    pub info: ModelInfo,
-    /// The instruction set the weights were packed for.
-    pub isa: Isa,
-    /// The folded f32 layers, when the builder was asked to keep them (for quantization).
-    pub source_layers: Vec<crate::weights::FoldedLayer>,
-    /// The quantized format of the weight file, `None` for a float state_dict.
-    pub format: Option<crate::quant::QFormat>,
-    /// The integer program of an `int8` or `int16x8` file.
-    pub quant: Option<Arc<crate::quant::compile::QModel>>,
+    graph: Graph,
+    info: ModelInfo,
+    isa: Isa,
+    source_layers: Vec<crate::weights::FoldedLayer>,
+    format: Option<QFormat>,
+    quant: Option<Arc<QModel>>,
 }
 
 /// One row of the per-layer table.
@@ -58,9 +56,9 @@ pub struct LayerRow {
     pub kernel: Option<(usize, usize)>,
     /// Stride where it applies.
     pub stride: Option<(usize, usize)>,
-    /// Input shape (NHWC).
+    /// Input shape.
     pub input: Shape,
-    /// Output shape (NHWC).
+    /// Output shape.
     pub output: Shape,
     /// Weights and biases after batch-norm folding.
     pub params: u64,
@@ -71,9 +69,61 @@ pub struct LayerRow {
 }
 
 impl Model {
-    /// Wraps a graph.
+    /// Wraps a graph whose weights were packed for `isa`.
     pub fn new(graph: Graph, info: ModelInfo, isa: Isa) -> Model {
         Model { graph, info, isa, source_layers: Vec::new(), format: None, quant: None }
+    }
+
+    /// Keeps the folded f32 layers (what `quantize` needs).
+    pub fn with_source_layers(mut self, layers: Vec<crate::weights::FoldedLayer>) -> Model {
+        self.source_layers = layers;
+        self
+    }
+
+    /// Applies the quantized format of `file`: records it, compiles the integer program of
+    /// `int8` / `int16x8` files, and swaps in the int8 weights of dynamic-range files.
+    pub fn with_format(mut self, file: &WeightFile, format: Option<QFormat>) -> Result<Model, Error> {
+        self.format = format;
+        if let Some(f) = format.filter(|f| f.integer()) {
+            let arch = self.info.arch.clone();
+            self.quant =
+                Some(Arc::new(crate::quant::compile::compile(&self.graph, file, f, self.isa, &arch)?));
+        }
+        if format == Some(QFormat::DynamicInt8) {
+            let arch = self.info.arch.clone();
+            crate::quant::hybrid::apply(&mut self.graph, file, self.isa, &arch)?;
+        }
+        Ok(self)
+    }
+
+    /// The graph with packed weights.
+    pub fn graph(&self) -> &Graph {
+        &self.graph
+    }
+
+    /// Facts about the model.
+    pub fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    /// The instruction set the weights were packed for.
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// The folded f32 layers, when the builder kept them (for quantization).
+    pub fn source_layers(&self) -> &[crate::weights::FoldedLayer] {
+        &self.source_layers
+    }
+
+    /// The quantized format of the weight file, `None` for a float state_dict.
+    pub fn format(&self) -> Option<QFormat> {
+        self.format
+    }
+
+    /// The integer program of an `int8` or `int16x8` file.
+    pub fn quant(&self) -> Option<&Arc<QModel>> {
+        self.quant.as_ref()
     }
 
     /// Number of output classes.
@@ -81,7 +131,22 @@ impl Model {
         self.info.classes.len()
     }
 
-    /// Builds the plan for an NHWC input of `n x h x w`.
+    /// Names of the graph inputs, in the order [`Session::run_all`] takes them.
+    pub fn input_names(&self) -> Vec<&str> {
+        self.graph.inputs.iter().map(|i| i.name.as_str()).collect()
+    }
+
+    /// Names of the graph outputs, in the order [`Session::run_all`] returns them.
+    pub fn output_names(&self) -> Vec<&str> {
+        self.graph.outputs().into_iter().map(|o| o.0).collect()
+    }
+
+    /// Names of the state slots.
+    pub fn state_names(&self) -> Vec<&str> {
+        self.graph.states.iter().map(|s| s.name.as_str()).collect()
+    }
+
+    /// Builds the plan for an image input of `n` images of `h x w`.
     pub fn plan(&self, n: usize, h: usize, w: usize) -> Result<Plan, Error> {
         Plan::new(&self.graph, n, h, w)
     }
@@ -91,62 +156,34 @@ impl Model {
         Session::new(Arc::clone(self), opts)
     }
 
-    /// Bytes held by packed weights and biases in memory.
+    /// Bytes held by the weights in memory: the integer program's for `int8` / `int16x8`
+    /// files, else the packed float (or dynamic-range int8) weights, biases and norms.
     pub fn packed_weight_bytes(&self) -> usize {
-        let mut n = 0;
-        for node in &self.graph.nodes {
-            n += match &node.op {
-                Op::Conv(c) => {
-                    c.bias.len()
-                        + match &c.weights {
-                            ConvWeights::Pointwise(p) => p.data.len(),
-                            ConvWeights::Depthwise(p) => p.data.len(),
-                            ConvWeights::General(p) => p.data.len(),
-                            ConvWeights::Hybrid(h) => h.w_scale.len() + (h.packed.k * h.packed.n).div_ceil(4),
-                        }
-                }
-                Op::Dense(d) => {
-                    d.bias.len()
-                        + match &d.hybrid {
-                            Some(h) => h.w_scale.len() + (h.packed.k * h.packed.n).div_ceil(4),
-                            None => d.weights.data.len(),
-                        }
-                }
-                Op::LayerNorm(l) => l.gamma.len() + l.beta.len(),
-                _ => 0,
-            };
+        match &self.quant {
+            Some(q) => q.weight_bytes,
+            None => self.graph.nodes.iter().map(|n| n.op.packed_bytes()).sum(),
         }
-        n * 4
     }
 
     /// The per-layer table at batch 1 and input `h x w`.
     pub fn layers(&self, h: usize, w: usize) -> Result<Vec<LayerRow>, Error> {
         let plan = self.plan(1, h, w)?;
         Ok(plan
-            .steps
+            .steps()
             .iter()
             .map(|s| {
-                let node = &self.graph.nodes[s.node];
-                let (kernel, stride, params) = match &node.op {
-                    Op::Conv(c) => (
-                        Some(c.kernel),
-                        Some(c.stride),
-                        (c.cout * (c.cin / c.groups) * c.kernel.0 * c.kernel.1 + c.cout) as u64,
-                    ),
-                    Op::Dense(d) => (None, None, (d.k * d.m + d.m) as u64),
-                    Op::LayerNorm(l) => (None, None, (l.gamma.len() + l.beta.len()) as u64),
-                    _ => (None, None, 0),
-                };
+                let node = &self.graph.nodes[s.node()];
+                let win = node.op.window();
                 LayerRow {
                     name: node.name.clone(),
                     kind: node.op.kind(),
-                    kernel,
-                    stride,
-                    input: s.in_shape,
-                    output: s.out_shape,
-                    params,
-                    macs: s.macs,
-                    residual: node.inputs.len() > 1,
+                    kernel: win.map(|w| w.kernel),
+                    stride: win.map(|w| w.stride),
+                    input: s.in_shape(),
+                    output: s.out_shape(),
+                    params: node.op.params(),
+                    macs: s.macs(),
+                    residual: node.inputs.len() > 1 && matches!(node.op, crate::op::Op::Conv(_)),
                 }
             })
             .collect())

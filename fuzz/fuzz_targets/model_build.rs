@@ -39,7 +39,7 @@ fuzz_target!(|data: &[u8]| {
     };
     let classes = model.num_classes();
     assert!(classes > 0);
-    assert_eq!(model.info.classes.len(), classes);
+    assert_eq!(model.info().classes.len(), classes);
     if let Err(e) = model.layers(32, 32) {
         return one_line(&e);
     }

@@ -5,13 +5,11 @@ pub mod mobilenetv1;
 pub mod mobilenetv2;
 pub mod mobilevit;
 
-use stairnet_engine::quant::compile::compile;
 use stairnet_engine::quant::QFormat;
 use stairnet_engine::weight_file::WeightFile;
 use stairnet_engine::{Error, Model};
 use stairnet_ops::Isa;
 use std::path::Path;
-use std::sync::Arc;
 
 /// Options for building a model.
 #[derive(Clone, Copy, Debug)]
@@ -72,15 +70,7 @@ pub fn build(arch: Option<&str>, file: &WeightFile, opts: &BuildOptions) -> Resu
             ),
         });
     }
-    let mut model = build_float(name, file, isa, opts)?;
-    model.format = format;
-    if let Some(f) = format.filter(|f| f.integer()) {
-        model.quant = Some(Arc::new(compile(&model.graph, file, f, isa, name)?));
-    }
-    if format == Some(QFormat::DynamicInt8) {
-        stairnet_engine::quant::hybrid::apply(&mut model.graph, file, isa, name)?;
-    }
-    Ok(model)
+    build_float(name, file, isa, opts)?.with_format(file, format)
 }
 
 /// Architectures whose layers are all convolutions, pooling and linear layers (the ones the

@@ -14,7 +14,7 @@
 //! Channel widths and the class count are read from the weight shapes, so every width
 //! multiplier and head size loads.
 
-use stairnet_engine::graph::{Conv, Dense, Graph, Op, PadSpec, ValueId};
+use stairnet_engine::graph::{Conv, Dense, GlobalAvgPool, Graph, Op, PadSpec, ValueId};
 use stairnet_engine::image_input::Normalization;
 use stairnet_engine::weight_file::WeightFile;
 use stairnet_engine::weights::WeightReader;
@@ -115,7 +115,7 @@ pub fn build(file: &WeightFile, arch: &str, isa: Isa, record: bool) -> Result<Mo
         }
     }
     let features = b.c;
-    let pooled = b.g.push("global_pool", Op::GlobalAvgPool, vec![b.x]);
+    let pooled = b.g.push("global_pool", Op::GlobalAvgPool(GlobalAvgPool), vec![b.x]);
     let head = b.r.linear("classifier", features, "global_pool");
     let (usage, layers) = b.r.finish_with_layers()?;
     let Some((w, shape, bias)) = head else {
@@ -145,8 +145,7 @@ pub fn build(file: &WeightFile, arch: &str, isa: Isa, record: bool) -> Result<Mo
         file_weight_bytes: usage.file_bytes,
         bn_eps,
     };
-    let mut model = Model::new(b.g, info, isa);
-    model.source_layers = layers;
+    let model = Model::new(b.g, info, isa).with_source_layers(layers);
     Ok(model)
 }
 

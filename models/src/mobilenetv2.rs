@@ -6,7 +6,7 @@
 //! Canonical names are timm's; torchvision names are mapped by [`torchvision_name`].
 //! Padding is PyTorch's symmetric `k / 2`.
 
-use stairnet_engine::graph::{Conv, Dense, Graph, Op, PadSpec, ValueId};
+use stairnet_engine::graph::{Conv, Dense, GlobalAvgPool, Graph, Op, PadSpec, ValueId};
 use stairnet_engine::image_input::Normalization;
 use stairnet_engine::weight_file::WeightFile;
 use stairnet_engine::weights::WeightReader;
@@ -164,7 +164,7 @@ pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa, record: bo
     }
     b.conv_bn("conv_head", "bn2", 1, 1, false, Activation::Relu6, None);
     let features = b.c;
-    let pooled = b.g.push("global_pool", Op::GlobalAvgPool, vec![b.x]);
+    let pooled = b.g.push("global_pool", Op::GlobalAvgPool(GlobalAvgPool), vec![b.x]);
     let head = b.r.linear("classifier", features, "global_pool");
     let (usage, layers) = b.r.finish_with_layers()?;
     let Some((w, shape, bias)) = head else {
@@ -194,8 +194,7 @@ pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa, record: bo
         file_weight_bytes: usage.file_bytes,
         bn_eps,
     };
-    let mut model = Model::new(b.g, info, isa);
-    model.source_layers = layers;
+    let model = Model::new(b.g, info, isa).with_source_layers(layers);
     Ok(model)
 }
 

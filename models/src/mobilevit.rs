@@ -7,7 +7,10 @@
 //! `ln_eps` (default 1e-5). Maps of odd size before a MobileViT block (7x7 at a 224 input)
 //! are resized bilinearly to the next even size and back, as timm does.
 
-use stairnet_engine::graph::{Conv, Dense, Graph, LayerNorm, Op, PadSpec, ResizeTo, ValueId};
+use stairnet_engine::graph::{
+    Attention, Concat, Conv, Dense, Fold2x2, GlobalAvgPool, Graph, LayerNorm, Op, PadSpec, Resize, ResizeTo,
+    Unfold2x2, ValueId,
+};
 use stairnet_engine::image_input::Normalization;
 use stairnet_engine::weight_file::WeightFile;
 use stairnet_engine::weights::WeightReader;
@@ -124,16 +127,16 @@ impl Builder<'_> {
         self.conv_bn(&format!("{p}.conv_kxk"), 3, 1, false, End::Silu, None);
         self.linear(&format!("{p}.conv_1x1"), true, false, End::Linear, None);
         let map = self.x;
-        self.push(&format!("{p}.resize_even"), Op::Resize(ResizeTo::EvenCeil), vec![map]);
+        self.push(&format!("{p}.resize_even"), Op::Resize(Resize(ResizeTo::EvenCeil)), vec![map]);
         let even = self.x;
-        self.push(&format!("{p}.unfold"), Op::Unfold2x2, vec![even]);
+        self.push(&format!("{p}.unfold"), Op::Unfold2x2(Unfold2x2), vec![even]);
         for l in 0..depth {
             let t = format!("{p}.transformer.{l}");
             let t0 = self.x;
             self.layer_norm(&format!("{t}.norm1"));
             let d = self.c;
             self.linear(&format!("{t}.attn.qkv"), false, true, End::Linear, None);
-            self.push(&format!("{t}.attn"), Op::Attention { heads: HEADS }, vec![self.x]);
+            self.push(&format!("{t}.attn"), Op::Attention(Attention { heads: HEADS }), vec![self.x]);
             self.c = d;
             self.linear(&format!("{t}.attn.proj"), false, true, End::Linear, Some(t0));
             let t1 = self.x;
@@ -149,11 +152,11 @@ impl Builder<'_> {
             }
         }
         self.layer_norm(&format!("{p}.norm"));
-        self.push(&format!("{p}.fold"), Op::Fold2x2 { like: even }, vec![self.x]);
-        self.push(&format!("{p}.resize_back"), Op::Resize(ResizeTo::Like(map)), vec![self.x]);
+        self.push(&format!("{p}.fold"), Op::Fold2x2(Fold2x2 { like: even }), vec![self.x]);
+        self.push(&format!("{p}.resize_back"), Op::Resize(Resize(ResizeTo::Like(map))), vec![self.x]);
         self.conv_bn(&format!("{p}.conv_proj"), 1, 1, false, End::Silu, None);
         let proj_c = self.c;
-        self.push(&format!("{p}.concat"), Op::Concat, vec![block_in, self.x]);
+        self.push(&format!("{p}.concat"), Op::Concat(Concat), vec![block_in, self.x]);
         self.c = c_in.zip(proj_c).map(|(a, b)| a + b);
         self.conv_bn(&format!("{p}.conv_fusion"), 3, 1, false, End::Silu, None);
     }
@@ -188,7 +191,7 @@ pub fn build(file: &WeightFile, arch: &str, isa: Isa) -> Result<Model, Error> {
     }
     b.conv_bn("final_conv", 1, 1, false, End::Silu, None);
     let features = b.c;
-    let pooled = b.g.push("global_pool", Op::GlobalAvgPool, vec![b.x]);
+    let pooled = b.g.push("global_pool", Op::GlobalAvgPool(GlobalAvgPool), vec![b.x]);
     let w = b.r.tensor("head.fc.weight", &[None, features]);
     let classes =
         w.as_ref().map(|(_, s)| s[0]).or(b.r.shape_of("head.fc.weight").and_then(|s| s.first().copied()));

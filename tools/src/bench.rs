@@ -70,7 +70,7 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     let t1 = Instant::now();
     let model = Arc::new(models::build(a.arch.as_deref(), &file, &opts)?);
     drop(file);
-    let precision = model.format.map_or("f32", |f| f.name());
+    let precision = model.format().map_or("f32", |f| f.name());
     if let Some(p) = &a.precision {
         if p != precision {
             return Err(CliError(format!(
@@ -78,7 +78,7 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
             )));
         }
     }
-    let (h, w) = a.input_size.map_or(model.info.default_input, |s| (s, s));
+    let (h, w) = a.input_size.map_or(model.info().default_input, |s| (s, s));
     let mut session =
         model.session(SessionOptions { threads: a.threads, no_fusion: a.no_fusion, ..Default::default() })?;
     let macs = session.prepare(1, h, w)?.macs();
@@ -106,8 +106,8 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
         // Each format against the peak of the instructions its kernels use: FMA for float
         // formats, the AVX2 int16-pair multiply-add for the integer ones (on AVX2 machines).
         let peak = match precision {
-            "f32" | "f16" => stairnet::ops::peak::f32_fma_gmacs(model.isa).map(|p| (p, "FMA")),
-            "int8" | "int16x8" => stairnet::ops::peak::i8_madd_gmacs(model.isa).map(|p| (p, "vpmaddwd")),
+            "f32" | "f16" => stairnet::ops::peak::f32_fma_gmacs(model.isa()).map(|p| (p, "FMA")),
+            "int8" | "int16x8" => stairnet::ops::peak::i8_madd_gmacs(model.isa()).map(|p| (p, "vpmaddwd")),
             _ => None,
         };
         print_profile(&mut session, &x, a.runs.min(50), peak)?;
@@ -117,8 +117,8 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     if a.json {
         crate::outln!(
             "{}",
-            json!({"arch": model.info.arch, "threads": session.threads(), "precision": precision,
-            "isa": model.isa.suffix(), "input_size": [h, w], "median_ms": median, "min_ms": min, "p90_ms": p90,
+            json!({"arch": model.info().arch, "threads": session.threads(), "precision": precision,
+            "isa": model.isa().suffix(), "input_size": [h, w], "median_ms": median, "min_ms": min, "p90_ms": p90,
             "runs": a.runs, "warmup": a.warmup, "inferences_per_s": 1e3 / median, "macs": macs, "gmacs_per_s": gmacs,
             "startup_ms": (t_read + t_build).as_secs_f64() * 1e3, "read_ms": t_read.as_secs_f64() * 1e3,
             "build_ms": t_build.as_secs_f64() * 1e3, "arena_bytes": arena_bytes,
@@ -127,11 +127,11 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     } else {
         crate::outln!(
             "{} {}x{} batch 1, {} thread(s), {} kernels, {}",
-            model.info.arch,
+            model.info().arch,
             h,
             w,
             session.threads(),
-            model.isa.suffix(),
+            model.isa().suffix(),
             precision
         );
         crate::outln!(

@@ -209,8 +209,8 @@ fn run(args: &ModelArgs, input: &Path, output: &Path, allow_non_finite: bool) ->
         model.session(SessionOptions { threads: args.threads, non_finite, ..Default::default() })?;
     let y = session.run(&x)?;
     let mut meta = BTreeMap::new();
-    meta.insert("arch".to_string(), model.info.arch.clone());
-    meta.insert("classes".to_string(), model.info.classes.join(","));
+    meta.insert("arch".to_string(), model.info().arch.clone());
+    meta.insert("classes".to_string(), model.info().classes.join(","));
     weight_file::write_f32_atomic(output, &[("output", y.shape(), y.data())], &meta)?;
     Ok(())
 }
@@ -224,11 +224,11 @@ fn classify(
 ) -> Result<(), CliError> {
     let model = load_model(args)?;
     let norm = match preprocess {
-        None => model.info.normalization,
+        None => model.info().normalization,
         Some(s) => Normalization::from_name(s)
             .ok_or_else(|| CliError(format!("unknown --preprocess `{s}` (imagenet, keras, zero_one)")))?,
     };
-    let (h, w) = input_size.map_or(model.info.default_input, |s| (s, s));
+    let (h, w) = input_size.map_or(model.info().default_input, |s| (s, s));
     let limits = ImageLimits::default();
     let mut session = model.session(SessionOptions { threads: args.threads, ..Default::default() })?;
     let mut results = Vec::new();
@@ -246,7 +246,7 @@ fn classify(
                 .fold((0, f32::NEG_INFINITY), |acc, (i, &p)| if p > acc.1 { (i, p) } else { acc });
         results.push((path.display().to_string(), img.format.name(), best, probs));
     }
-    let classes = &model.info.classes;
+    let classes = &model.info().classes;
     if json {
         let items: Vec<_> = results
             .iter()
@@ -258,7 +258,7 @@ fn classify(
             .collect();
         crate::outln!(
             "{}",
-            json!({"arch": model.info.arch, "preprocess": norm.name(), "input_size": [h, w], "results": items})
+            json!({"arch": model.info().arch, "preprocess": norm.name(), "input_size": [h, w], "results": items})
         );
     } else {
         for (p, _, best, probs) in &results {
@@ -272,23 +272,23 @@ fn classify(
 fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: bool) -> Result<(), CliError> {
     let file = WeightFile::read(weights)?;
     let model = Arc::new(models::build(arch, &file, &BuildOptions::default())?);
-    let i = &model.info;
+    let i = &model.info();
     let (h, w) = input_size.map_or(i.default_input, |s| (s, s));
     let layers = model.layers(h, w)?;
     let macs: u64 = layers.iter().map(|l| l.macs).sum();
     let attn_macs = model.plan(1, h, w)?.attention_macs();
-    let format = model.format.map_or("f32", |f| f.name());
+    let format = model.format().map_or("f32", |f| f.name());
     let file_bytes: u64 = file.names().filter_map(|n| file.get(n)).map(|t| t.data.len() as u64).sum();
     let mut session = model.session(SessionOptions { threads: 1, ..Default::default() })?;
     session.prepare(1, h, w)?;
     let arena = session.arena_bytes();
-    let packed = model.quant.as_ref().map_or(model.packed_weight_bytes(), |q| q.weight_bytes);
+    let packed = model.quant().map_or(model.packed_weight_bytes(), |q| q.weight_bytes);
     if json {
         let rows: Vec<_> = layers
             .iter()
             .map(|l| {
                 json!({"name": l.name, "kind": l.kind, "kernel": l.kernel, "stride": l.stride,
-                "input": [l.input.h, l.input.w, l.input.c], "output": [l.output.h, l.output.w, l.output.c],
+                "input": [l.input.h(), l.input.w(), l.input.c()], "output": [l.output.h(), l.output.w(), l.output.c()],
                 "params": l.params, "macs": l.macs, "residual": l.residual})
             })
             .collect();
@@ -297,7 +297,7 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
             json!({"arch": i.arch, "classes": i.classes, "params": i.params,
             "params_with_bn_stats": i.params + i.bn_running_stats, "macs": macs, "attention_macs": attn_macs, "input_size": [h, w],
             "weight_bytes_file": file_bytes, "weight_bytes_packed": packed, "format": format, "arena_bytes": arena,
-            "bn_eps": i.bn_eps, "preprocess": i.normalization.name(), "isa": model.isa.suffix(), "layers": rows})
+            "bn_eps": i.bn_eps, "preprocess": i.normalization.name(), "isa": model.isa().suffix(), "layers": rows})
         );
         return Ok(());
     }
@@ -321,7 +321,7 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
     crate::outln!("activation arena  {} bytes at {h}x{w} batch 1", group(arena as u64));
     crate::outln!("batch-norm eps    {}", i.bn_eps);
     crate::outln!("preprocess        {}", i.normalization.name());
-    crate::outln!("kernels           {}", model.isa.suffix());
+    crate::outln!("kernels           {}", model.isa().suffix());
     crate::outln!();
     crate::outln!(
         "{:<28} {:<16} {:>6} {:>6} {:>16} {:>16} {:>10} {:>14}",
@@ -344,8 +344,8 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
             kind,
             k,
             s,
-            format!("{}x{}x{}", l.input.h, l.input.w, l.input.c),
-            format!("{}x{}x{}", l.output.h, l.output.w, l.output.c),
+            format!("{}x{}x{}", l.input.h(), l.input.w(), l.input.c()),
+            format!("{}x{}x{}", l.output.h(), l.output.w(), l.output.c()),
             group(l.params),
             group(l.macs)
         );

@@ -38,17 +38,17 @@ pub fn run(threads: usize) -> Result<(), CliError> {
     let per_run = t1.elapsed().as_secs_f64() * 1e3 / runs as f64;
     let max_ref = expected.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     let max_diff = y.data().iter().zip(&expected).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-    crate::outln!("stairnet demo: {} on {}", model.info.arch, weights.display());
+    crate::outln!("stairnet demo: {} on {}", model.info().arch, weights.display());
     crate::outln!(
         "  input {:?}, {} thread(s), {} kernels, startup {:.1} ms",
         x.shape(),
         session.threads(),
-        model.isa.suffix(),
+        model.isa().suffix(),
         startup.as_secs_f64() * 1e3
     );
     for (b, row) in y.data().chunks(model.num_classes()).enumerate() {
         let best = row.iter().enumerate().fold(0, |bi, (i, v)| if *v > row[bi] { i } else { bi });
-        crate::outln!("  image {b}: logits {row:?} -> {}", model.info.classes[best]);
+        crate::outln!("  image {b}: logits {row:?} -> {}", model.info().classes[best]);
     }
     crate::outln!("  PyTorch reference  {expected:?}");
     let rel = max_diff / max_ref.max(f32::MIN_POSITIVE);

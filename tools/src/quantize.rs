@@ -67,7 +67,7 @@ fn read_calibration(path: &Path, model: &Model, size: Option<usize>) -> Result<S
         if files.is_empty() {
             return Err(CliError(format!("{}: no calibration images", path.display())));
         }
-        let (h, w) = size.map_or(model.info.default_input, |s| (s, s));
+        let (h, w) = size.map_or(model.info().default_input, |s| (s, s));
         return Ok(Source::Images(files, h, w));
     }
     let file = WeightFile::read(path)?;
@@ -86,7 +86,7 @@ fn read_calibration(path: &Path, model: &Model, size: Option<usize>) -> Result<S
 
 impl Source {
     fn batches(&self, model: &Model) -> Box<dyn Iterator<Item = Result<Tensor, Error>> + '_> {
-        let norm = model.info.normalization;
+        let norm = model.info().normalization;
         match self {
             Source::Tensor(t) => {
                 let s = t.shape().to_vec();
@@ -158,7 +158,7 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
         )));
     }
     let model = Arc::new(models::build(a.arch.as_deref(), &file, &opts)?);
-    let arch = model.info.arch.clone();
+    let arch = model.info().arch.clone();
     if !models::CONV_ARCHS.contains(&arch.as_str()) && format != QFormat::F16 {
         return Err(CliError(format!("{arch}: {} covers MobileNetV1/V2 only", format.name())));
     }
@@ -172,7 +172,7 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
     } else {
         None
     };
-    let tensors = if format == QFormat::F16 && model.source_layers.is_empty() {
+    let tensors = if format == QFormat::F16 && model.source_layers().is_empty() {
         // Architectures with layer norms and attention (MobileViT) keep their state_dict
         // names: every float tensor is stored as F16.
         f16_state_dict(&file)?
@@ -181,7 +181,7 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
     };
     let mut extra = BTreeMap::new();
     extra.insert("stairnet.source".to_string(), a.weights.display().to_string());
-    let unfolded = model.source_layers.is_empty();
+    let unfolded = model.source_layers().is_empty();
     for (key, v) in file.metadata() {
         // A folded file has no batch norm left, so only the keys that still apply travel.
         if unfolded || key == "classes" || key == "preprocess" {

@@ -182,8 +182,8 @@ pub fn run(a: &ReportArgs) -> Result<(), CliError> {
         let mut opts = parse_isa(None)?;
         opts.record_layers = true;
         let float = Arc::new(models::build(Some(arch), &file, &opts)?);
-        let (h, w) = float.info.default_input;
-        let norm = float.info.normalization;
+        let (h, w) = float.info().default_input;
+        let norm = float.info().normalization;
         let (cal, held) = match &a.dataset {
             Some(d) => (
                 read_batches(&d.join(format!("{arch}.calibration.safetensors")))?,
@@ -198,7 +198,7 @@ pub fn run(a: &ReportArgs) -> Result<(), CliError> {
         let ranges = calibrate(&float, || cal.iter().cloned().map(Ok), Method::MinMax, 0)?;
         let reference = logits(&float, &held)?;
         let float_bytes: usize =
-            float.source_layers.iter().map(|l| 4 * (l.weight.len() + l.bias.len())).sum();
+            float.source_layers().iter().map(|l| 4 * (l.weight.len() + l.bias.len())).sum();
         let mut rows: Vec<(String, usize, Arc<Model>)> = vec![("float32".into(), float_bytes, float.clone())];
         for format in QFormat::ALL {
             let tensors = quantized_tensors(&float, format, Some(&ranges))?;

@@ -146,7 +146,7 @@ pub fn calibrate<I>(
 where
     I: Iterator<Item = Result<Tensor, Error>>,
 {
-    let graph: &Graph = &model.graph;
+    let graph: &Graph = model.graph();
     let names: Vec<&str> = graph.nodes.iter().map(|n| n.name.as_str()).collect();
     let residual_of: Vec<Option<usize>> = graph
         .nodes

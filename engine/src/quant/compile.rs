@@ -317,7 +317,7 @@ pub fn compile(
                     _ => None,
                 }
             }
-            Op::GlobalAvgPool => match (x, out) {
+            Op::GlobalAvgPool(_) => match (x, out) {
                 (Some(input), Some(output)) => {
                     let (_, sh) = quantize_multiplier(input.scale as f64 / output.scale as f64, rounding);
                     let oname = format!("{}.output_scale", node.name);
@@ -328,7 +328,18 @@ pub fn compile(
                 }
                 _ => None,
             },
-            other => {
+            // Every op without an integer kernel, by name: a new op must say here what the
+            // integer formats do with it.
+            other @ (Op::LayerNorm(_)
+            | Op::Attention(_)
+            | Op::Unfold2x2(_)
+            | Op::Fold2x2(_)
+            | Op::Resize(_)
+            | Op::Concat(_)
+            | Op::Add(_)
+            | Op::Reshape(_)
+            | Op::StateRead(_)
+            | Op::StateWrite(_)) => {
                 return Err(Error::InvalidConfig {
                     key: node.name.clone(),
                     reason: format!(

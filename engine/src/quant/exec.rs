@@ -1,8 +1,13 @@
 //! Running an integer program: the float plan's steps (unfused) over an int8 or int16 arena.
 
 use super::compile::{QBias, QLayer, QModel, QNode, QOp, QWeights};
-use crate::plan::{Plan, Shape, Step, StepGeom};
-use crate::session::{for_images, for_rows, gemm_row_align, split_io, Io};
+use crate::error::Error;
+use crate::op::conv::ConvGeom;
+use crate::op::Geom;
+use crate::plan::{Plan, Step, StepKind};
+use crate::session::parallel::{for_images, for_rows, gemm_row_align};
+use crate::session::{split_io, Io};
+use crate::shape::Shape;
 use stairnet_ops::quant::{conv, dwconv, gemm, i16 as q16, pool, quantize};
 
 /// Rows per integer GEMM chunk are a multiple of this: of every integer GEMM tile height
@@ -16,11 +21,11 @@ const CHUNK: usize = 768;
 /// (the vectorised quantizer of the element type): pixels are interleaved into a small f32
 /// buffer, which is then quantized straight into its contiguous NHWC place.
 fn quantize_input<T: Copy>(src: &[f32], s: Shape, dst: &mut [T], conv_chunk: impl Fn(&[f32], &mut [T])) {
-    let hw = s.h * s.w;
-    let c = s.c.max(1);
+    let hw = s.h() * s.w();
+    let c = s.c().max(1);
     let px = (CHUNK / c).max(1);
     let mut buf = [0f32; CHUNK];
-    for b in 0..s.n {
+    for b in 0..s.n() {
         let img = &src[b * c * hw..(b + 1) * c * hw];
         let out = &mut dst[b * c * hw..(b + 1) * c * hw];
         let mut p0 = 0;
@@ -60,8 +65,9 @@ pub(crate) fn execute(
     pool: Option<&rayon::ThreadPool>,
     threads: usize,
     mut times: Option<&mut Vec<f64>>,
-) {
-    let n_out = plan.output_shape.numel();
+) -> Result<(), Error> {
+    let (pin, pout) = (&plan.inputs[0], &plan.outputs[0]);
+    let n_out = pout.shape.numel();
     let mut clock = std::time::Instant::now();
     let mut tick = |times: &mut Option<&mut Vec<f64>>| {
         if let Some(t) = times {
@@ -73,37 +79,57 @@ pub(crate) fn execute(
     if q.format == super::QFormat::Int16x8 {
         let a = &mut arena16[..plan.arena_len];
         let iq = q.input;
-        quantize_input(input, plan.input_shape, &mut a[plan.input.clone()], |x, o| {
-            q16::quantize_i16(x, iq, o)
-        });
+        quantize_input(input, pin.shape, &mut a[pin.range.clone()], |x, o| q16::quantize_i16(x, iq, o));
         tick(&mut times);
         for step in &plan.steps {
-            run_step16(&q.nodes[step.node], step, a, pool, threads);
+            run_step16(node_of(q, step)?, step, a, pool, threads)?;
             tick(&mut times);
         }
-        q16::dequantize_i16(&a[plan.output.start..plan.output.start + n_out], oq, &mut out[..n_out]);
+        q16::dequantize_i16(&a[pout.range.start..pout.range.start + n_out], oq, &mut out[..n_out]);
     } else {
         let a = &mut arena8[..plan.arena_len];
         let iq = q.input;
-        let s = plan.input_shape;
-        let (img, hw) = (s.image_len(), s.h * s.w);
-        let dst = &mut a[plan.input.clone()];
+        let s = pin.shape;
+        let (img, hw, c, w) = (s.image_len(), s.h() * s.w(), s.c(), s.w());
+        let dst = &mut a[pin.range.clone()];
         let isa = stairnet_ops::Isa::detect();
         // Split over image rows like the layers (each thread quantizes the rows it reads first).
-        for_rows(pool, threads, 1, s.n * s.h, s.w * s.c, 1, dst, |rows, o| {
-            for_images(rows, s.h, |b, r, off| {
+        for_rows(pool, threads, 1, s.n() * s.h(), w * c, 1, dst, |rows, o| {
+            for_images(rows, s.h(), |b, r, off| {
                 let x = &input[b * img..(b + 1) * img];
-                let o = &mut o[off * s.w * s.c..(off + r.len()) * s.w * s.c];
-                quantize::quantize_nchw_pixels_i8_isa(isa, x, s.c, hw, r.start * s.w..r.end * s.w, iq, o);
+                let o = &mut o[off * w * c..(off + r.len()) * w * c];
+                quantize::quantize_nchw_pixels_i8_isa(isa, x, c, hw, r.start * w..r.end * w, iq, o);
             });
         });
         tick(&mut times);
         for step in &plan.steps {
-            run_step8(q, &q.nodes[step.node], step, a, pool, threads);
+            run_step8(q, node_of(q, step)?, step, a, pool, threads)?;
             tick(&mut times);
         }
-        quantize::dequantize_i8(&a[plan.output.start..plan.output.start + n_out], oq, &mut out[..n_out]);
+        quantize::dequantize_i8(&a[pout.range.start..pout.range.start + n_out], oq, &mut out[..n_out]);
     }
+    Ok(())
+}
+
+fn node_of<'q>(q: &'q QModel, step: &Step) -> Result<&'q QNode, Error> {
+    q.nodes
+        .get(step.node)
+        .ok_or_else(|| Error::internal(format!("integer program has no node {}", step.node)))
+}
+
+fn geom(step: &Step) -> Result<&Geom, Error> {
+    match &step.kind {
+        StepKind::Op(g) => Ok(g),
+        StepKind::Fused(_) => Err(Error::internal("integer programs run unfused")),
+    }
+}
+
+fn mismatch(node: &QNode, g: &Geom) -> Error {
+    let op = match node.op {
+        QOp::Layer(_) => "layer",
+        QOp::Mean { .. } => "mean",
+    };
+    Error::internal(format!("integer {op} planned as {g:?}"))
 }
 
 fn bias32(l: &QLayer) -> &[i32] {
@@ -127,12 +153,16 @@ fn run_step8(
     arena: &mut [i8],
     pool: Option<&rayon::ThreadPool>,
     threads: usize,
-) {
+) -> Result<(), Error> {
     let Io { out, x, second: res, .. } = split_io(arena, &step.output, &step.scratch, &step.inputs);
-    let xs = step.in_shape;
-    match (&node.op, step.geom) {
-        (QOp::Layer(l), StepGeom::Gemm { m }) => {
-            let QWeights::Gemm8(b) = &l.weights else { return };
+    let g = geom(step)?;
+    match (&node.op, g) {
+        (
+            QOp::Layer(l),
+            Geom::Conv(ConvGeom::Gemm { m, .. }) | Geom::Dense(crate::op::dense::DenseGeom { rows: m }),
+        ) => {
+            let m = *m;
+            let QWeights::Gemm8(b) = &l.weights else { return Err(mismatch(node, g)) };
             let (k, nn) = (b.k, b.n);
             for_rows(pool, threads, 1, m, nn, gemm_row_align(m, threads, QGEMM_ROW_ALIGN), out, |rows, o| {
                 let add = match (&l.add, res) {
@@ -145,38 +175,41 @@ fn run_step8(
                 gemm::qgemm(rows.len(), &x[rows.start * k..rows.end * k], k, b, o, nn, &ep);
             });
         }
-        (QOp::Layer(l), StepGeom::Depthwise(s)) => {
-            let QWeights::Depthwise8(w) = &l.weights else { return };
+        (QOp::Layer(l), Geom::Conv(ConvGeom::Depthwise(s, images))) => {
+            let QWeights::Depthwise8(w) = &l.weights else { return Err(mismatch(node, g)) };
             let row_len = s.ow * s.c;
-            for_rows(pool, threads, 2, xs.n * s.oh, row_len, 1, out, |rows, o| {
+            let img_len = s.h * s.w * s.c;
+            for_rows(pool, threads, 2, images * s.oh, row_len, 1, out, |rows, o| {
                 for_images(rows, s.oh, |img, r, off| {
-                    let input = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
+                    let input = &x[img * img_len..(img + 1) * img_len];
                     let o = &mut o[off * row_len..(off + r.len()) * row_len];
-                    dwconv::qdwconv(&s, input, l.zp_in, w, bias32(l), &l.requant, o, r);
+                    dwconv::qdwconv(s, input, l.zp_in, w, bias32(l), &l.requant, o, r);
                 });
             });
         }
-        (QOp::Layer(l), StepGeom::Conv(s)) => {
-            let QWeights::Conv8(w) = &l.weights else { return };
+        (QOp::Layer(l), Geom::Conv(ConvGeom::Direct(s, images))) => {
+            let QWeights::Conv8(w) = &l.weights else { return Err(mismatch(node, g)) };
             let row_len = s.ow * s.cout;
-            for_rows(pool, threads, 2, xs.n * s.oh, row_len, 1, out, |rows, o| {
+            let img_len = s.h * s.w * s.cin;
+            for_rows(pool, threads, 2, images * s.oh, row_len, 1, out, |rows, o| {
                 for_images(rows, s.oh, |img, r, off| {
-                    let input = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
+                    let input = &x[img * img_len..(img + 1) * img_len];
                     let o = &mut o[off * row_len..(off + r.len()) * row_len];
-                    conv::qconv(&s, input, l.zp_in, w, bias32(l), &l.requant, o, r);
+                    conv::qconv(s, input, l.zp_in, w, bias32(l), &l.requant, o, r);
                 });
             });
         }
-        (QOp::Mean { input, output }, StepGeom::Pool { hw }) => {
+        (QOp::Mean { input, output }, Geom::GlobalAvgPool(pg)) => {
+            let (hw, c) = (pg.hw, pg.c);
             let p = pool::MeanParams::new(*input, *output, hw, q.rounding);
-            for b in 0..xs.n {
-                let src = &x[b * hw * xs.c..(b + 1) * hw * xs.c];
-                pool::qmean(hw, xs.c, src, &mut out[b * xs.c..(b + 1) * xs.c], &p);
+            for b in 0..pg.images {
+                let src = &x[b * hw * c..(b + 1) * hw * c];
+                pool::qmean(hw, c, src, &mut out[b * c..(b + 1) * c], &p);
             }
         }
-        // The compiler pairs every integer op with the family the planner picked.
-        _ => {}
+        (_, g) => return Err(mismatch(node, g)),
     }
+    Ok(())
 }
 
 fn run_step16(
@@ -185,12 +218,16 @@ fn run_step16(
     arena: &mut [i16],
     pool: Option<&rayon::ThreadPool>,
     threads: usize,
-) {
+) -> Result<(), Error> {
     let Io { out, x, second: res, .. } = split_io(arena, &step.output, &step.scratch, &step.inputs);
-    let xs = step.in_shape;
-    match (&node.op, step.geom) {
-        (QOp::Layer(l), StepGeom::Gemm { m }) => {
-            let QWeights::Gemm16(b) = &l.weights else { return };
+    let g = geom(step)?;
+    match (&node.op, g) {
+        (
+            QOp::Layer(l),
+            Geom::Conv(ConvGeom::Gemm { m, .. }) | Geom::Dense(crate::op::dense::DenseGeom { rows: m }),
+        ) => {
+            let m = *m;
+            let QWeights::Gemm16(b) = &l.weights else { return Err(mismatch(node, g)) };
             let (k, nn) = (b.k, b.n);
             for_rows(pool, threads, 1, m, nn, gemm_row_align(m, threads, QGEMM_ROW_ALIGN), out, |rows, o| {
                 let add = match (&l.add, res) {
@@ -212,35 +249,39 @@ fn run_step16(
                 );
             });
         }
-        (QOp::Layer(l), StepGeom::Depthwise(s)) => {
-            let QWeights::Depthwise16(w) = &l.weights else { return };
+        (QOp::Layer(l), Geom::Conv(ConvGeom::Depthwise(s, images))) => {
+            let QWeights::Depthwise16(w) = &l.weights else { return Err(mismatch(node, g)) };
             let row_len = s.ow * s.c;
-            for_rows(pool, threads, 2, xs.n * s.oh, row_len, 1, out, |rows, o| {
+            let img_len = s.h * s.w * s.c;
+            for_rows(pool, threads, 2, images * s.oh, row_len, 1, out, |rows, o| {
                 for_images(rows, s.oh, |img, r, off| {
-                    let input = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
+                    let input = &x[img * img_len..(img + 1) * img_len];
                     let o = &mut o[off * row_len..(off + r.len()) * row_len];
-                    q16::qdwconv16(&s, input, w, bias64(l), &l.requant, o, r);
+                    q16::qdwconv16(s, input, w, bias64(l), &l.requant, o, r);
                 });
             });
         }
-        (QOp::Layer(l), StepGeom::Conv(s)) => {
-            let QWeights::Conv16(w) = &l.weights else { return };
+        (QOp::Layer(l), Geom::Conv(ConvGeom::Direct(s, images))) => {
+            let QWeights::Conv16(w) = &l.weights else { return Err(mismatch(node, g)) };
             let row_len = s.ow * s.cout;
-            for_rows(pool, threads, 2, xs.n * s.oh, row_len, 1, out, |rows, o| {
+            let img_len = s.h * s.w * s.cin;
+            for_rows(pool, threads, 2, images * s.oh, row_len, 1, out, |rows, o| {
                 for_images(rows, s.oh, |img, r, off| {
-                    let input = &x[img * xs.image_len()..(img + 1) * xs.image_len()];
+                    let input = &x[img * img_len..(img + 1) * img_len];
                     let o = &mut o[off * row_len..(off + r.len()) * row_len];
-                    q16::qconv16(&s, input, w, bias64(l), &l.requant, o, r);
+                    q16::qconv16(s, input, w, bias64(l), &l.requant, o, r);
                 });
             });
         }
-        (QOp::Mean { input, output }, StepGeom::Pool { hw }) => {
+        (QOp::Mean { input, output }, Geom::GlobalAvgPool(pg)) => {
+            let (hw, c) = (pg.hw, pg.c);
             let p = q16::Mean16Params::new(*input, *output, hw);
-            for b in 0..xs.n {
-                let src = &x[b * hw * xs.c..(b + 1) * hw * xs.c];
-                q16::qmean16(hw, xs.c, src, &mut out[b * xs.c..(b + 1) * xs.c], &p);
+            for b in 0..pg.images {
+                let src = &x[b * hw * c..(b + 1) * hw * c];
+                q16::qmean16(hw, c, src, &mut out[b * c..(b + 1) * c], &p);
             }
         }
-        _ => {}
+        (_, g) => return Err(mismatch(node, g)),
     }
+    Ok(())
 }

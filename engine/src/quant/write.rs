@@ -74,13 +74,13 @@ pub fn quantized_tensors(
     format: QFormat,
     ranges: Option<&Ranges>,
 ) -> Result<Vec<OwnedTensor>, Error> {
-    if model.source_layers.is_empty() {
+    if model.source_layers().is_empty() {
         return Err(Error::InvalidConfig {
             key: "quantize".into(),
-            reason: format!("{} kept no folded layers to quantize", model.info.arch),
+            reason: format!("{} kept no folded layers to quantize", model.info().arch),
         });
     }
-    let graph: &Graph = &model.graph;
+    let graph: &Graph = model.graph();
     let mut params: HashMap<String, QuantParams> = HashMap::new();
     let mut out = Vec::new();
     let act = |lo: f32, hi: f32| match format {
@@ -105,7 +105,7 @@ pub fn quantized_tensors(
             }
         }
     }
-    for l in &model.source_layers {
+    for l in model.source_layers() {
         let cout = l.shape[0];
         let quantize_this = match format {
             QFormat::F16 => false,

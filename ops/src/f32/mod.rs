@@ -3,6 +3,7 @@
 pub mod attention;
 pub mod conv;
 pub mod dwconv;
+pub mod eltwise;
 pub mod gemm;
 pub mod layernorm;
 pub mod layout;
