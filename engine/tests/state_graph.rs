@@ -157,3 +157,12 @@ fn the_memory_limit_is_checked_before_allocating() {
     let small = Tensor::new(vec![1, 4], vec![0.5; 4]).unwrap();
     assert!(s.run_all(&[&small, &small]).is_ok());
 }
+
+#[test]
+fn an_image_shape_for_a_vector_graph_is_an_input_error() {
+    let m = model(Isa::detect());
+    let mut s = m.session(SessionOptions { threads: 1, ..Default::default() }).unwrap();
+    let e = s.prepare(1, 8, 8).unwrap_err();
+    assert!(matches!(e, Error::InputShape { .. }), "{e}");
+    assert_eq!(s.arena_bytes(), 0);
+}

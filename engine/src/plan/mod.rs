@@ -115,11 +115,11 @@ impl Plan {
     /// `fusable`: keep the inputs of fusable blocks live for [`Plan::fused`].
     pub fn build(graph: &Graph, shapes_in: &[Shape], fusable: bool) -> Result<Plan, Error> {
         if shapes_in.len() != graph.inputs.len() {
-            return Err(Error::internal(format!(
-                "{} input shapes for {} graph inputs",
-                shapes_in.len(),
-                graph.inputs.len()
-            )));
+            return Err(Error::InputShape {
+                expected: format!("{} input tensor(s)", graph.inputs.len()),
+                found: vec![shapes_in.len()],
+                reason: "wrong number of inputs".into(),
+            });
         }
         let first = *shapes_in.first().ok_or_else(|| Error::internal("graph has no input"))?;
         let bad_input = |s: Shape, reason: &str| Error::InputShape {
@@ -129,7 +129,16 @@ impl Plan {
         };
         for (gi, s) in graph.inputs.iter().zip(shapes_in) {
             if s.layout() != gi.layout || s.c() != gi.channels {
-                return Err(Error::internal(format!("input {} planned as {s:?}", gi.name)));
+                return Err(Error::InputShape {
+                    expected: format!(
+                        "input {}: {} with {} channels",
+                        gi.name,
+                        gi.layout.api_axes(),
+                        gi.channels
+                    ),
+                    found: s.api_dims(),
+                    reason: format!("a {} value", s.layout().name()),
+                });
             }
             if s.dims().contains(&0) {
                 return Err(bad_input(*s, "every axis must be at least 1"));

@@ -183,19 +183,18 @@ impl Session {
     /// sizes the arena and the state. A plan whose state slots differ in shape from the
     /// current ones starts from zero state.
     pub fn prepare_shapes(&mut self, shapes: &[Shape]) -> Result<&Plan, Error> {
-        let hit = self.plans.iter().position(|(s, _)| s == shapes);
-        let entry = match hit {
-            Some(i) => self.plans.remove(i),
-            None => (shapes.to_vec(), self.build_plan(shapes)?),
+        self.cache_plan(shapes)?;
+        let Some((_, plan)) = self.plans.last() else {
+            return Err(Error::internal("plan cache empty after insert"));
         };
-        let plan = &entry.1;
-        let limit = if self.opts.max_memory == 0 { DEFAULT_MAX_MEMORY } else { self.opts.max_memory };
-        let elem = arena_elem_bytes(&self.model) as u64;
-        let arena_bytes = (plan.arena_len as u64).saturating_mul(elem);
-        let state_bytes = (plan.state_len as u64).saturating_mul(4);
+        let limit = self.memory_limit();
+        let (arena_bytes, state_bytes) = plan_bytes(&self.model, plan);
         if arena_bytes.saturating_add(state_bytes) > limit {
             let what = if state_bytes > arena_bytes { "state" } else { "activation arena" };
-            return Err(Error::MemoryLimit { what, needed: arena_bytes.saturating_add(state_bytes), limit });
+            let needed = arena_bytes.saturating_add(state_bytes);
+            // Not kept: a later `arena_bytes()` reports what is allocated.
+            self.plans.pop();
+            return Err(Error::MemoryLimit { what, needed, limit });
         }
         match self.model.quant() {
             Some(q) if q.format == crate::quant::QFormat::Int16x8 => grow(&mut self.qarena16, plan.arena_len),
@@ -206,14 +205,47 @@ impl Session {
             self.state = vec![0.0; plan.state_len];
             self.state_shapes = plan.state_shapes.clone();
         }
-        self.plans.push(entry);
-        if self.plans.len() > PLAN_CACHE {
-            self.plans.remove(0);
-        }
         match self.plans.last() {
             Some((_, p)) => Ok(p),
             None => Err(Error::internal("plan cache empty after insert")),
         }
+    }
+
+    /// Bytes the activation arena and the state would take for an image input of `n`
+    /// images of `h x w`, from the plan alone: nothing is allocated, and no memory limit
+    /// applies (for reports such as `stairnet info`).
+    pub fn plan_memory(&mut self, n: usize, h: usize, w: usize) -> Result<u64, Error> {
+        let c = self.model.graph().input_channels();
+        self.cache_plan(&[Shape::nhwc(n, h, w, c)])?;
+        let Some((_, plan)) = self.plans.last() else {
+            return Err(Error::internal("plan cache empty after insert"));
+        };
+        let (a, s) = plan_bytes(&self.model, plan);
+        // Planned, not allocated: do not leave it as the current plan.
+        self.plans.pop();
+        Ok(a.saturating_add(s))
+    }
+
+    /// The memory limit in bytes.
+    fn memory_limit(&self) -> u64 {
+        if self.opts.max_memory == 0 {
+            DEFAULT_MAX_MEMORY
+        } else {
+            self.opts.max_memory
+        }
+    }
+
+    /// Moves the plan for `shapes` to the back of the cache, building it if needed.
+    fn cache_plan(&mut self, shapes: &[Shape]) -> Result<(), Error> {
+        let entry = match self.plans.iter().position(|(s, _)| s == shapes) {
+            Some(i) => self.plans.remove(i),
+            None => (shapes.to_vec(), self.build_plan(shapes)?),
+        };
+        self.plans.push(entry);
+        if self.plans.len() > PLAN_CACHE {
+            self.plans.remove(0);
+        }
+        Ok(())
     }
 
     fn build_plan(&self, shapes: &[Shape]) -> Result<Plan, Error> {
@@ -554,6 +586,12 @@ impl Session {
         }
         Ok(())
     }
+}
+
+/// Bytes of the arena (in the model's element type) and of the state of `plan`.
+fn plan_bytes(model: &Model, plan: &Plan) -> (u64, u64) {
+    let elem = arena_elem_bytes(model) as u64;
+    ((plan.arena_len as u64).saturating_mul(elem), (plan.state_len as u64).saturating_mul(4))
 }
 
 /// Grows `buf` to hold `len` elements after alignment.
