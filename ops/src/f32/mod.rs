@@ -7,6 +7,7 @@ pub mod eltwise;
 pub mod gemm;
 pub mod layernorm;
 pub mod layout;
+pub mod lstm;
 pub mod patches;
 pub mod pool;
 pub mod resize;
