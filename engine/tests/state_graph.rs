@@ -40,8 +40,7 @@ fn model(isa: Isa) -> Arc<Model> {
     let logits = g.push("fc", Op::Dense(dense), vec![cat]);
     let sum = g.push("sum", Op::Add(Add), vec![prev, logits]);
     let written = g.push("acc.write", Op::StateWrite(state::StateWrite { slot }), vec![sum]);
-    let total =
-        g.push("total", Op::Reshape(Reshape { layout: Layout::Ntc, item: vec![1, M] }), vec![written]);
+    let total = g.push("total", Op::Reshape(Reshape::keep_batch(Layout::Ntc, &[1, M])), vec![written]);
     g.add_output("logits", logits);
     g.add_output("total", total);
     let info = ModelInfo {

@@ -4,6 +4,7 @@
 pub mod mobilenetv1;
 pub mod mobilenetv2;
 pub mod mobilevit;
+pub mod temporal;
 
 use stairnet_engine::quant::QFormat;
 use stairnet_engine::weight_file::WeightFile;
@@ -40,6 +41,7 @@ pub const ARCHITECTURES: &[&str] = &[
     "mobilevit_xxs",
     "mobilevit_xs",
     "mobilevit_s",
+    "mobilenetv2_100_lstm",
 ];
 
 /// The architecture to use: `arch` if given, else the file's `arch` metadata.
@@ -95,6 +97,7 @@ fn build_float(name: &str, file: &WeightFile, isa: Isa, opts: &BuildOptions) -> 
         }
         "mobilenetv1_025" => mobilenetv1::build(file, name, isa, opts.record_layers),
         "mobilevit_xxs" | "mobilevit_xs" | "mobilevit_s" => mobilevit::build(file, name, isa),
+        "mobilenetv2_100_lstm" => temporal::build_mobilenetv2_lstm(file, name, None, isa),
         _ => Err(Error::UnknownArch { name: name.to_string(), known: ARCHITECTURES.to_vec() }),
     }
 }

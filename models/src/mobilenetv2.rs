@@ -64,14 +64,14 @@ pub fn torchvision_name(canonical: &str) -> String {
 }
 
 /// Builder state: the reader, the graph, the current value and its channel count.
-struct Builder<'f> {
-    r: WeightReader<'f>,
-    g: Graph,
-    isa: Isa,
-    x: ValueId,
+pub(crate) struct Builder<'f> {
+    pub(crate) r: WeightReader<'f>,
+    pub(crate) g: Graph,
+    pub(crate) isa: Isa,
+    pub(crate) x: ValueId,
     /// Channels of `x`; `None` once a tensor that defines it was unusable (reading goes on
     /// so that every problem is reported).
-    c: Option<usize>,
+    pub(crate) c: Option<usize>,
 }
 
 impl Builder<'_> {
@@ -133,38 +133,7 @@ pub fn build(file: &WeightFile, arch: &str, layout: Layout, isa: Isa, record: bo
 
     // RGB input.
     let mut b = Builder { r, g: Graph::new(3), isa, x: Graph::INPUT, c: Some(3) };
-    b.conv_bn("conv_stem", "bn1", 3, 2, false, Activation::Relu6, None);
-
-    for (i, &(count, stride)) in STAGES.iter().enumerate() {
-        for j in 0..count {
-            let p = format!("blocks.{i}.{j}");
-            let s = if j == 0 { stride } else { 1 };
-            let (block_in, cin) = (b.x, b.c);
-            if i == 0 {
-                b.conv_bn(&format!("{p}.conv_dw"), &format!("{p}.bn1"), 3, s, true, Activation::Relu6, None);
-                b.conv_bn(&format!("{p}.conv_pw"), &format!("{p}.bn2"), 1, 1, false, Activation::None, None);
-            } else {
-                b.conv_bn(&format!("{p}.conv_pw"), &format!("{p}.bn1"), 1, 1, false, Activation::Relu6, None);
-                b.conv_bn(&format!("{p}.conv_dw"), &format!("{p}.bn2"), 3, s, true, Activation::Relu6, None);
-                // The residual rule needs the projection's width before building it.
-                let cout =
-                    file.get(&rename(&format!("{p}.conv_pwl.weight"))).and_then(|t| t.shape.first().copied());
-                let residual = (s == 1 && cin.is_some() && cout == cin).then_some(block_in);
-                b.conv_bn(
-                    &format!("{p}.conv_pwl"),
-                    &format!("{p}.bn3"),
-                    1,
-                    1,
-                    false,
-                    Activation::None,
-                    residual,
-                );
-            }
-        }
-    }
-    b.conv_bn("conv_head", "bn2", 1, 1, false, Activation::Relu6, None);
-    let features = b.c;
-    let pooled = b.g.push("global_pool", Op::GlobalAvgPool(GlobalAvgPool), vec![b.x]);
+    let (pooled, features) = trunk(&mut b, file, &rename);
     let head = b.r.linear("classifier", features, "global_pool");
     let (usage, layers) = b.r.finish_with_layers()?;
     let Some((w, shape, bias)) = head else {
@@ -237,6 +206,49 @@ pub fn timm_state_dict_shapes(classes: usize) -> Vec<(String, Vec<usize>)> {
     v.push(("classifier.weight".into(), vec![classes, 1280]));
     v.push(("classifier.bias".into(), vec![classes]));
     v
+}
+
+/// Emits the MobileNetV2 trunk on `b.x` (an image value): stem, the seven stages,
+/// `conv_head`, global pooling. Tensor names are canonical (timm) through `rename`. Returns
+/// the pooled value (`[n, features]`) and the feature count (`None` if unusable).
+pub(crate) fn trunk(
+    b: &mut Builder<'_>,
+    file: &WeightFile,
+    rename: &dyn Fn(&str) -> String,
+) -> (ValueId, Option<usize>) {
+    b.conv_bn("conv_stem", "bn1", 3, 2, false, Activation::Relu6, None);
+
+    for (i, &(count, stride)) in STAGES.iter().enumerate() {
+        for j in 0..count {
+            let p = format!("blocks.{i}.{j}");
+            let s = if j == 0 { stride } else { 1 };
+            let (block_in, cin) = (b.x, b.c);
+            if i == 0 {
+                b.conv_bn(&format!("{p}.conv_dw"), &format!("{p}.bn1"), 3, s, true, Activation::Relu6, None);
+                b.conv_bn(&format!("{p}.conv_pw"), &format!("{p}.bn2"), 1, 1, false, Activation::None, None);
+            } else {
+                b.conv_bn(&format!("{p}.conv_pw"), &format!("{p}.bn1"), 1, 1, false, Activation::Relu6, None);
+                b.conv_bn(&format!("{p}.conv_dw"), &format!("{p}.bn2"), 3, s, true, Activation::Relu6, None);
+                // The residual rule needs the projection's width before building it.
+                let cout =
+                    file.get(&rename(&format!("{p}.conv_pwl.weight"))).and_then(|t| t.shape.first().copied());
+                let residual = (s == 1 && cin.is_some() && cout == cin).then_some(block_in);
+                b.conv_bn(
+                    &format!("{p}.conv_pwl"),
+                    &format!("{p}.bn3"),
+                    1,
+                    1,
+                    false,
+                    Activation::None,
+                    residual,
+                );
+            }
+        }
+    }
+    b.conv_bn("conv_head", "bn2", 1, 1, false, Activation::Relu6, None);
+    let features = b.c;
+    let pooled = b.g.push("global_pool", Op::GlobalAvgPool(GlobalAvgPool), vec![b.x]);
+    (pooled, features)
 }
 
 #[cfg(test)]

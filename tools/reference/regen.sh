@@ -19,6 +19,7 @@ SCRIPTS=(
   make_mobilenetv2.py
   make_mobilenetv1.py
   make_mobilevit.py
+  make_temporal.py    # reads the mnv2_timm_w035_64x48_b2_f32 weights
   make_quantized.py   # after the float scripts: reads their weight files
 )
 

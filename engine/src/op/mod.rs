@@ -12,7 +12,9 @@ pub mod conv;
 pub mod dense;
 pub mod fold;
 pub mod fused_ir;
+pub mod last_step;
 pub mod layer_norm;
+pub mod lstm;
 pub mod pool;
 pub mod reshape;
 pub mod resize;
@@ -263,6 +265,10 @@ op_list! {
     Add(add::Add),
     /// A view of a value under another shape (no copy).
     Reshape(reshape::Reshape),
+    /// An LSTM layer over sequences.
+    Lstm(lstm::Lstm),
+    /// The last step of each sequence.
+    LastStep(last_step::LastStep),
     /// Reads a state slot (its value from the previous run, zeros after a reset).
     StateRead(state::StateRead),
     /// Writes a state slot for the next run; its output is a view of its input.

@@ -338,6 +338,8 @@ pub fn compile(
             | Op::Concat(_)
             | Op::Add(_)
             | Op::Reshape(_)
+            | Op::Lstm(_)
+            | Op::LastStep(_)
             | Op::StateRead(_)
             | Op::StateWrite(_)) => {
                 return Err(Error::InvalidConfig {
