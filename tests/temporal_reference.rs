@@ -136,3 +136,100 @@ fn bad_temporal_inputs_and_weights_are_typed_errors() {
     }
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+/// Frame `t` of every sequence of a clip `[N, T, 3, H, W]`, as `[N, 3, H, W]`.
+fn frame(clip: &Tensor, t: usize) -> Tensor {
+    let s = clip.shape();
+    let per = s[2] * s[3] * s[4];
+    let mut v = Vec::with_capacity(s[0] * per);
+    for b in 0..s[0] {
+        let start = (b * s[1] + t) * per;
+        v.extend_from_slice(&clip.data()[start..start + per]);
+    }
+    Tensor::new(vec![s[0], s[2], s[3], s[4]], v).unwrap()
+}
+
+/// The clip made of frames `ts` of `clip`, in that order.
+fn clip_of(clip: &Tensor, ts: &[usize]) -> Tensor {
+    let s = clip.shape();
+    let per = s[2] * s[3] * s[4];
+    let mut v = Vec::new();
+    for b in 0..s[0] {
+        for &t in ts {
+            let start = (b * s[1] + t) * per;
+            v.extend_from_slice(&clip.data()[start..start + per]);
+        }
+    }
+    Tensor::new(vec![s[0], ts.len(), s[2], s[3], s[4]], v).unwrap()
+}
+
+/// Step `t` of `[N, T, C]`.
+fn step(y: &[f32], n: usize, t_len: usize, c: usize, t: usize) -> Vec<f32> {
+    (0..n).flat_map(|b| y[(b * t_len + t) * c..(b * t_len + t + 1) * c].to_vec()).collect()
+}
+
+#[test]
+fn streams_match_pytorch_and_the_whole_sequence_runs() {
+    let tmp = std::env::temp_dir().join(format!("stairnet-temporal-stream-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let file = joined_weights(&tmp);
+    let io = WeightFile::read(&fixtures().join(CASE).join("io.safetensors")).unwrap();
+    let input = io.get("input").unwrap();
+    let x = Tensor::new(input.shape.clone(), input.to_f32().unwrap()).unwrap();
+    let (n, t_len, classes) = (x.shape()[0], x.shape()[1], 4);
+    let opts = SessionOptions { threads: 1, ..Default::default() };
+
+    // seq2seq streams recurrently: after frame t, step t of the whole sequence.
+    let seq = Arc::new(
+        build_mobilenetv2_lstm(&file, "mobilenetv2_100_lstm", Some(Mode::Seq2Seq), Isa::detect()).unwrap(),
+    );
+    let want = io.get("output_seq2seq").unwrap().to_f32().unwrap();
+    let whole = seq.session(opts).unwrap().run(&x).unwrap();
+    let mut st = seq.stream(opts).unwrap();
+    for t in 0..t_len {
+        let y = st.push(&frame(&x, t)).unwrap();
+        assert_eq!(y.shape(), [n, classes]);
+        let e = rel_err(y.data(), &step(&want, n, t_len, classes, t));
+        assert!(e <= TOL, "seq2seq frame {t}: {e:.3e} of max|PyTorch|");
+        let e = rel_err(y.data(), &step(whole.data(), n, t_len, classes, t));
+        assert!(e <= 1e-5, "seq2seq frame {t}: {e:.3e} of the whole-sequence run");
+    }
+    assert_eq!(st.backbone_runs(), t_len as u64, "the backbone runs once per frame");
+
+    // seq2one sees the last `window` (5) frames: PyTorch's prefix runs for the first five,
+    // then the whole-sequence run of the window for later frames.
+    let one = Arc::new(build(None, &file, &BuildOptions::default()).unwrap());
+    let prefix = io.get("output_seq2one_prefix").unwrap().to_f32().unwrap();
+    let mut st = one.stream(opts).unwrap();
+    let mut first = None;
+    let order: Vec<usize> = (0..t_len).chain(0..t_len).collect();
+    for (i, &t) in order.iter().enumerate() {
+        let y = st.push(&frame(&x, t)).unwrap();
+        if i == 0 {
+            first = Some(y.clone());
+        }
+        if i < t_len {
+            let e = rel_err(y.data(), &step(&prefix, n, t_len, classes, i));
+            assert!(e <= TOL, "seq2one frame {i}: {e:.3e} of max|PyTorch|");
+        }
+        if i == order.len() - 1 {
+            // The window is frames 0..5 again: PyTorch's whole-sequence output.
+            let e = rel_err(y.data(), &io.get("output_seq2one").unwrap().to_f32().unwrap());
+            assert!(e <= TOL, "seq2one frame {i}: {e:.3e} of max|PyTorch|");
+        }
+        let ts: Vec<usize> = order[i.saturating_sub(4)..=i].to_vec();
+        let w = one.session(opts).unwrap().run(&clip_of(&x, &ts)).unwrap();
+        let e = rel_err(y.data(), w.data());
+        assert!(e <= 1e-5, "seq2one frame {i}: {e:.3e} of the whole-sequence run over {ts:?}");
+    }
+    assert_eq!(st.backbone_runs(), order.len() as u64);
+    // A wrong frame size mid-stream is an error that changes nothing.
+    let small = Tensor::new(vec![n, 3, 40, 40], vec![0.0; n * 3 * 1600]).unwrap();
+    assert!(matches!(st.push(&small), Err(stairnet::engine::Error::InputShape { .. })));
+    assert_eq!(st.frames(), order.len() as u64);
+    // reset(): the next output is a fresh stream's, bit for bit.
+    st.reset();
+    let again = st.push(&frame(&x, 0)).unwrap();
+    assert_eq!(Some(again), first);
+    std::fs::remove_dir_all(&tmp).ok();
+}

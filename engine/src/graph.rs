@@ -163,3 +163,38 @@ impl Graph {
         output
     }
 }
+
+impl Graph {
+    /// A graph of the nodes `nodes` of this one (in order), reading `input` (a value of
+    /// this graph, which becomes the new graph's single input `name`) and giving `output`.
+    /// Weights are shared, not copied. Fails if a node reads a value outside the range.
+    pub fn extract(
+        &self,
+        nodes: std::ops::Range<usize>,
+        input: (ValueId, &str, Layout, usize),
+        output: ValueId,
+    ) -> Result<Graph, crate::Error> {
+        let mut g = Graph::empty();
+        let mut map = std::collections::HashMap::new();
+        map.insert(input.0, g.add_input(input.1, input.2, input.3));
+        for node in self.nodes.get(nodes.clone()).unwrap_or(&[]) {
+            let mut inputs = Vec::with_capacity(node.inputs.len());
+            for v in &node.inputs {
+                inputs.push(*map.get(v).ok_or_else(|| {
+                    crate::Error::internal(format!("extract: {} reads a value outside the range", node.name))
+                })?);
+            }
+            let out = g.push(node.name.clone(), node.op.clone(), inputs);
+            map.insert(node.output, out);
+        }
+        let out =
+            *map.get(&output).ok_or_else(|| crate::Error::internal("extract: output outside the range"))?;
+        g.add_output("output", out);
+        Ok(g)
+    }
+
+    /// The index of the node named `name`.
+    pub fn node_index(&self, name: &str) -> Option<usize> {
+        self.nodes.iter().position(|n| n.name == name)
+    }
+}

@@ -43,6 +43,7 @@ pub struct Model {
     source_layers: Vec<crate::weights::FoldedLayer>,
     format: Option<QFormat>,
     quant: Option<Arc<QModel>>,
+    stream: Option<Arc<crate::stream::StreamSpec>>,
 }
 
 /// One row of the per-layer table.
@@ -71,7 +72,7 @@ pub struct LayerRow {
 impl Model {
     /// Wraps a graph whose weights were packed for `isa`.
     pub fn new(graph: Graph, info: ModelInfo, isa: Isa) -> Model {
-        Model { graph, info, isa, source_layers: Vec::new(), format: None, quant: None }
+        Model { graph, info, isa, source_layers: Vec::new(), format: None, quant: None, stream: None }
     }
 
     /// Keeps the folded f32 layers (what `quantize` needs).
@@ -94,6 +95,26 @@ impl Model {
             crate::quant::hybrid::apply(&mut self.graph, file, self.isa, &arch)?;
         }
         Ok(self)
+    }
+
+    /// Adds how this (temporal) model streams frame by frame.
+    pub fn with_stream(mut self, spec: crate::stream::StreamSpec) -> Model {
+        self.stream = Some(Arc::new(spec));
+        self
+    }
+
+    /// How this model streams, for temporal models.
+    pub fn stream_spec(&self) -> Option<&Arc<crate::stream::StreamSpec>> {
+        self.stream.as_ref()
+    }
+
+    /// A frame-by-frame stream (own sessions) on this temporal model.
+    pub fn stream(&self, opts: SessionOptions) -> Result<crate::stream::Stream, Error> {
+        let spec = self.stream.as_ref().ok_or_else(|| Error::InvalidConfig {
+            key: "stream".into(),
+            reason: format!("{} is not a temporal model", self.info.arch),
+        })?;
+        crate::stream::Stream::new(Arc::clone(spec), opts)
     }
 
     /// The graph with packed weights.

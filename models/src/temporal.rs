@@ -8,14 +8,14 @@
 //! view), run through the backbone as `N·T` images, and unfolded into `[N, T, features]`.
 
 use crate::mobilenetv2::{trunk, Builder};
-use stairnet_engine::graph::{Dense, Graph, Op};
+use stairnet_engine::graph::{Dense, Graph, Op, SlotShape};
 use stairnet_engine::image_input::Normalization;
 use stairnet_engine::op::last_step::LastStep;
 use stairnet_engine::op::lstm::Lstm;
 use stairnet_engine::op::reshape::{Dim, Reshape};
 use stairnet_engine::weight_file::WeightFile;
 use stairnet_engine::weights::WeightReader;
-use stairnet_engine::{Error, Layout, Model, ModelInfo, TensorProblem};
+use stairnet_engine::{Error, Layout, Model, ModelInfo, StreamSpec, TensorProblem};
 use stairnet_ops::f32::gemm::PackedB;
 use stairnet_ops::f32::lstm::PackedLstm;
 use stairnet_ops::{Activation, Isa};
@@ -88,7 +88,11 @@ pub fn build_mobilenetv2_lstm(
             (Some(wi), Some(wh), Some(bi), Some(bh), Some(i), Some(h)) => {
                 let weights = PackedLstm::pack(isa, i, h, &wi.0, &wh.0, &bi.0, &bh.0)
                     .ok_or_else(|| Error::internal("LSTM lengths checked by the reader"))?;
-                x = b.g.push(format!("lstm.l{k}"), Op::Lstm(Lstm { weights, state: None }), vec![x]);
+                x = b.g.push(
+                    format!("lstm.l{k}"),
+                    Op::Lstm(Lstm { weights: std::sync::Arc::new(weights), state: None }),
+                    vec![x],
+                );
                 width = Some(h);
             }
             _ => width = None,
@@ -114,6 +118,7 @@ pub fn build_mobilenetv2_lstm(
     let dense =
         Dense { k, m, weights: PackedB::pack_nk(isa, m, k, &w), bias, act: Activation::None, hybrid: None };
     b.g.push("fc", Op::Dense(dense), vec![head_in]);
+    let window = window_of(file)?;
     let info = ModelInfo {
         arch: arch.to_string(),
         classes: crate::class_names(file, m)?,
@@ -124,5 +129,68 @@ pub fn build_mobilenetv2_lstm(
         file_weight_bytes: usage.file_bytes,
         bn_eps,
     };
-    Ok(Model::new(b.g, info, isa))
+    let spec = stream_spec(&b.g, &info, isa, mode, window, features)?;
+    Ok(Model::new(b.g, info, isa).with_stream(spec))
+}
+
+/// Metadata `window`: frames a sequence-to-one stream sees (default 5, the paper's length).
+fn window_of(file: &WeightFile) -> Result<usize, Error> {
+    match file.metadata().get("window") {
+        None => Ok(5),
+        Some(s) => s.trim().parse::<usize>().ok().filter(|&w| (1..=4096).contains(&w)).ok_or_else(|| {
+            Error::InvalidConfig {
+                key: "window".into(),
+                reason: format!("{s:?} is not a frame count in 1..=4096"),
+            }
+        }),
+    }
+}
+
+/// The per-frame model and the head of a clip graph built above (weights shared).
+fn stream_spec(
+    clip: &Graph,
+    info: &ModelInfo,
+    isa: Isa,
+    mode: Mode,
+    window: usize,
+    features: Option<usize>,
+) -> Result<StreamSpec, Error> {
+    let idx = |name: &str| clip.node_index(name).ok_or_else(|| Error::internal(format!("no node {name}")));
+    let (frames, seq, pool) = (idx("frames")?, idx("sequence")?, idx("global_pool")?);
+    let features = features.ok_or_else(|| Error::internal("features checked by the reader"))?;
+    let frame_in = (clip.nodes[frames].output, "frame", Layout::Nhwc, 3);
+    let frame = clip.extract(frames + 1..seq, frame_in, clip.nodes[pool].output)?;
+    let seq_out = clip.nodes[seq].output;
+    let last = clip.nodes.last().map(|n| n.output).ok_or_else(|| Error::internal("empty graph"))?;
+    let (head, window) = match mode {
+        Mode::Seq2One => (
+            clip.extract(seq + 1..clip.nodes.len(), (seq_out, "features", Layout::Ntc, features), last)?,
+            Some(window),
+        ),
+        Mode::Seq2Seq => {
+            // One step per frame: each LSTM layer keeps h and c in a state slot.
+            let mut g = Graph::empty();
+            let mut x = g.add_input("features", Layout::Ntc, features);
+            for node in &clip.nodes[seq + 1..] {
+                let op = match &node.op {
+                    Op::Lstm(l) => {
+                        let h = l.weights.hidden();
+                        let slot = g.add_state(
+                            node.name.clone(),
+                            SlotShape::Batch { layout: Layout::Nc, item: vec![2 * h] },
+                        );
+                        Op::Lstm(Lstm { weights: std::sync::Arc::clone(&l.weights), state: Some(slot) })
+                    }
+                    other => other.clone(),
+                };
+                x = g.push(node.name.clone(), op, vec![x]);
+            }
+            g.add_output("output", x);
+            (g, None)
+        }
+    };
+    let classes = info.classes.len();
+    let frame = std::sync::Arc::new(Model::new(frame, info.clone(), isa));
+    let head = std::sync::Arc::new(Model::new(head, info.clone(), isa));
+    Ok(StreamSpec { frame, head, window, features, classes })
 }

@@ -11,7 +11,9 @@ and `fc.*` tensors, F16 values) and `io.safetensors`; the test joins the two und
 `backbone.` exactly as `model.state_dict()` names them.
 
 io.safetensors: `input` [N, T, 3, H, W] f32 (oldest frame first), `output_seq2one`
-[N, classes], `output_seq2seq` [N, T, classes], `act.features` [N, T, 1280] (the
+[N, classes], `output_seq2seq` [N, T, classes], `output_seq2one_prefix` [N, T, classes]
+(step k: the seq2one model over frames 0..k, what a stream reports after frame k),
+`act.features` [N, T, 1280] (the
 backbone output per frame), `act.lstm` [N, T, hidden] (the last LSTM layer, every step).
 
 Usage: make_temporal.py [--out DIR] (normally through tools/reference/regen.sh).
@@ -51,8 +53,10 @@ class TemporalLstm(nn.Module):
         n, t = x.shape[:2]
         f = self.backbone(x.flatten(0, 1)).view(n, t, -1)
         y, _ = self.lstm(f)
+        # What a seq2one stream reports after frame k: the model over frames 0..k.
+        prefix = torch.stack([self.fc(self.lstm(f[:, : k + 1])[0][:, -1]) for k in range(t)], dim=1)
         return {"act.features": f, "act.lstm": y, "output_seq2one": self.fc(y[:, -1]),
-                "output_seq2seq": self.fc(y)}
+                "output_seq2seq": self.fc(y), "output_seq2one_prefix": prefix}
 
 
 def main() -> int:

@@ -13,6 +13,7 @@ use stairnet_ops::f32::gemm::PackedB;
 use stairnet_ops::f32::{conv, dwconv, gemm, silu};
 use stairnet_ops::pad::conv_out_len;
 use stairnet_ops::{Activation, Isa, Pad4};
+use std::sync::Arc;
 
 /// How a convolution pads its input.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -34,14 +35,16 @@ impl PadSpec {
 }
 
 /// The packed weights of a convolution, in the layout of the kernel family that runs it.
+/// Shared (`Arc`) so graphs made from one set of weights (a clip graph and its per-frame
+/// graph) hold them once.
 #[derive(Clone, Debug)]
 pub enum ConvWeights {
     /// 1x1, stride 1, no padding, one group: a GEMM over pixels.
-    Pointwise(PackedB),
+    Pointwise(Arc<PackedB>),
     /// One filter per channel.
-    Depthwise(PackedDw),
+    Depthwise(Arc<PackedDw>),
     /// Anything else (the stem, grouped convs).
-    General(PackedConv),
+    General(Arc<PackedConv>),
     /// A 1x1 convolution with int8 weights run by the hybrid (dynamic-range) kernel.
     Hybrid(Box<HybridWeights>),
 }
@@ -131,11 +134,11 @@ impl Conv {
         let (kh, kw) = kernel;
         let no_pad = matches!(pad, PadSpec::Explicit(p) if p == Pad4::default());
         let weights = if kernel == (1, 1) && stride == (1, 1) && no_pad && groups == 1 {
-            ConvWeights::Pointwise(PackedB::pack_nk(isa, cout, cin, w))
+            ConvWeights::Pointwise(Arc::new(PackedB::pack_nk(isa, cout, cin, w)))
         } else if groups == cin && groups == cout {
-            ConvWeights::Depthwise(PackedDw::pack(isa, cout, kh, kw, w))
+            ConvWeights::Depthwise(Arc::new(PackedDw::pack(isa, cout, kh, kw, w)))
         } else {
-            ConvWeights::General(PackedConv::pack(isa, cout, cin / groups, kh, kw, w))
+            ConvWeights::General(Arc::new(PackedConv::pack(isa, cout, cin / groups, kh, kw, w)))
         };
         Conv { cin, cout, kernel, stride, pad, groups, weights, bias, act, silu: false }
     }

@@ -10,8 +10,8 @@ use stairnet_ops::f32::lstm::{self, PackedLstm};
 /// One LSTM layer (PyTorch `nn.LSTM` layer `k`, gate order i, f, g, o).
 #[derive(Clone, Debug)]
 pub struct Lstm {
-    /// Packed weights.
-    pub weights: PackedLstm,
+    /// Packed weights (shared by the clip and streaming graphs).
+    pub weights: std::sync::Arc<PackedLstm>,
     /// The state slot holding `[n, 2H]` (h then c) between runs; `None`: zero state each run.
     pub state: Option<usize>,
 }

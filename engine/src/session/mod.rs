@@ -74,6 +74,8 @@ pub struct SessionOptions {
     /// Most bytes the activation arena and state may take; 0 = [`DEFAULT_MAX_MEMORY`]. A plan
     /// over the limit fails with [`Error::MemoryLimit`] before anything is allocated.
     pub max_memory: u64,
+    /// Plans kept per session (one per input shape seen); 0 = 4.
+    pub plan_cache: usize,
 }
 
 /// A session: owns its arena, plans and state; one inference at a time (`&mut self`).
@@ -242,7 +244,8 @@ impl Session {
             None => (shapes.to_vec(), self.build_plan(shapes)?),
         };
         self.plans.push(entry);
-        if self.plans.len() > PLAN_CACHE {
+        let cap = if self.opts.plan_cache == 0 { PLAN_CACHE } else { self.opts.plan_cache };
+        if self.plans.len() > cap {
             self.plans.remove(0);
         }
         Ok(())
