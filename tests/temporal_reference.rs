@@ -4,7 +4,7 @@
 
 use stairnet::engine::weight_file::{write_atomic, DType, TensorToWrite, WeightFile};
 use stairnet::engine::{Model, SessionOptions, Tensor};
-use stairnet::models::temporal::{build_mobilenetv2_lstm, Mode};
+use stairnet::models::temporal::{build_lstm, Backbone, Mode};
 use stairnet::models::{build, BuildOptions};
 use stairnet::ops::Isa;
 use std::collections::BTreeMap;
@@ -12,7 +12,16 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 const TOL: f32 = 1e-4;
-const CASE: &str = "tmp_mnv2_w035_lstm_48x40_t5_b2";
+/// Cases: (directory, name of the last LSTM node, backbone).
+const CASES: [(&str, &str, Backbone); 2] = [
+    ("tmp_mnv2_w035_lstm_48x40_t5_b2", "lstm.l1", Backbone::MobileNetV2),
+    ("tmp_mvit_xxs_lstm_64_t5", "lstm.l0", Backbone::MobileVit),
+];
+
+/// Tensors of the backbone fixture that a `num_classes=0` backbone does not have.
+fn is_head(name: &str) -> bool {
+    name.starts_with("classifier.") || name.starts_with("head.fc.")
+}
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
@@ -20,20 +29,16 @@ fn fixtures() -> PathBuf {
 
 /// The full state_dict as `save_file(model.state_dict())` writes it: the committed
 /// backbone weights under `backbone.` (classifier dropped) plus the case's head.
-fn joined_weights(dir: &Path) -> WeightFile {
-    let head = WeightFile::read(&fixtures().join(CASE).join("head.safetensors")).unwrap();
+fn joined_weights(case: &str, dir: &Path) -> WeightFile {
+    let head = WeightFile::read(&fixtures().join(case).join("head.safetensors")).unwrap();
     let backbone_case = head.metadata().get("backbone").unwrap().clone();
     let bb = WeightFile::read(&fixtures().join(backbone_case).join("weights.safetensors")).unwrap();
-    let names: Vec<String> = bb
-        .tensors()
-        .iter()
-        .filter(|t| !t.name.starts_with("classifier."))
-        .map(|t| format!("backbone.{}", t.name))
-        .collect();
+    let names: Vec<String> =
+        bb.tensors().iter().filter(|t| !is_head(&t.name)).map(|t| format!("backbone.{}", t.name)).collect();
     let mut list: Vec<TensorToWrite> = bb
         .tensors()
         .iter()
-        .filter(|t| !t.name.starts_with("classifier."))
+        .filter(|t| !is_head(&t.name))
         .zip(&names)
         .map(|(t, n)| TensorToWrite { name: n, dtype: t.dtype, shape: &t.shape, data: &t.data })
         .collect();
@@ -50,7 +55,7 @@ fn joined_weights(dir: &Path) -> WeightFile {
         .filter(|(k, _)| *k != "backbone")
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
-    let path = dir.join("w.safetensors");
+    let path = dir.join(format!("{case}.safetensors"));
     write_atomic(&path, &list, &meta).unwrap();
     WeightFile::read(&path).unwrap()
 }
@@ -62,23 +67,29 @@ fn rel_err(a: &[f32], r: &[f32]) -> f32 {
 }
 
 #[test]
-fn mobilenetv2_lstm_matches_pytorch_for_whole_sequences() {
-    let tmp = std::env::temp_dir().join(format!("stairnet-temporal-{}", std::process::id()));
+fn lstm_models_match_pytorch_for_whole_sequences() {
+    for (case, last_lstm, backbone) in CASES {
+        whole_sequences(case, last_lstm, backbone);
+    }
+}
+
+fn whole_sequences(case: &str, last_lstm: &str, backbone: Backbone) {
+    let tmp = std::env::temp_dir().join(format!("stairnet-temporal-{}-{case}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
-    let file = joined_weights(&tmp);
-    let io = WeightFile::read(&fixtures().join(CASE).join("io.safetensors")).unwrap();
+    let file = joined_weights(case, &tmp);
+    let io = WeightFile::read(&fixtures().join(case).join("io.safetensors")).unwrap();
     let input = io.get("input").unwrap();
     assert_eq!(input.shape.len(), 5, "[N, T, 3, H, W]");
     let x = Tensor::new(input.shape.clone(), input.to_f32().unwrap()).unwrap();
     // seq2one from metadata, through the generic builder.
     let m1: Arc<Model> = Arc::new(build(None, &file, &BuildOptions::default()).unwrap());
-    assert_eq!(m1.info().arch, "mobilenetv2_100_lstm");
+    assert_eq!(m1.info().arch, file.metadata()["arch"]);
     for (mode, key) in [(Mode::Seq2One, "output_seq2one"), (Mode::Seq2Seq, "output_seq2seq")] {
         let model = match mode {
             Mode::Seq2One => Arc::clone(&m1),
-            Mode::Seq2Seq => Arc::new(
-                build_mobilenetv2_lstm(&file, "mobilenetv2_100_lstm", Some(mode), Isa::detect()).unwrap(),
-            ),
+            Mode::Seq2Seq => {
+                Arc::new(build_lstm(&file, &m1.info().arch, backbone, Some(mode), Isa::detect()).unwrap())
+            }
         };
         let want = io.get(key).unwrap();
         let mut outs = Vec::new();
@@ -94,7 +105,7 @@ fn mobilenetv2_lstm_matches_pytorch_for_whole_sequences() {
         assert_eq!(outs[0], outs[1], "{key}: 1 vs 2 threads bit-identical");
         // Localise: the per-frame features and the LSTM outputs.
         let mut s = model.session(SessionOptions { threads: 1, ..Default::default() }).unwrap();
-        let (_, taps) = s.run_capture(&x, &["sequence", "lstm.l1"]).unwrap();
+        let (_, taps) = s.run_capture(&x, &["sequence", last_lstm]).unwrap();
         for (tap, name) in taps.iter().zip(["act.features", "act.lstm"]) {
             let r = io.get(name).unwrap();
             assert_eq!(tap.shape(), &r.shape[..], "{name}");
@@ -103,18 +114,14 @@ fn mobilenetv2_lstm_matches_pytorch_for_whole_sequences() {
         }
     }
     // Parameters as PyTorch counts them: backbone + both LSTM layers (two bias vectors each) + fc.
-    let head = WeightFile::read(&fixtures().join(CASE).join("head.safetensors")).unwrap();
+    let head = WeightFile::read(&fixtures().join(case).join("head.safetensors")).unwrap();
     let head_params: u64 = head.tensors().iter().map(|t| t.shape.iter().product::<usize>() as u64).sum();
-    let bb = WeightFile::read(&fixtures().join("mnv2_timm_w035_64x48_b2_f32").join("weights.safetensors"))
-        .unwrap();
+    let bb_case = head.metadata()["backbone"].clone();
+    let bb = WeightFile::read(&fixtures().join(bb_case).join("weights.safetensors")).unwrap();
     let bb_params: u64 = bb
         .tensors()
         .iter()
-        .filter(|t| {
-            !t.name.starts_with("classifier.")
-                && !t.name.contains("running_")
-                && !t.name.contains("num_batches")
-        })
+        .filter(|t| !is_head(&t.name) && !t.name.contains("running_") && !t.name.contains("num_batches"))
         .map(|t| t.shape.iter().product::<usize>() as u64)
         .sum();
     assert_eq!(m1.info().params, bb_params + head_params);
@@ -125,7 +132,7 @@ fn mobilenetv2_lstm_matches_pytorch_for_whole_sequences() {
 fn bad_temporal_inputs_and_weights_are_typed_errors() {
     let tmp = std::env::temp_dir().join(format!("stairnet-temporal-bad-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
-    let file = joined_weights(&tmp);
+    let file = joined_weights(CASES[0].0, &tmp);
     let model = Arc::new(build(None, &file, &BuildOptions::default()).unwrap());
     let mut s = model.session(SessionOptions { threads: 1, ..Default::default() }).unwrap();
     // An image where a clip is expected, T = 0, a wrong channel count.
@@ -170,19 +177,24 @@ fn step(y: &[f32], n: usize, t_len: usize, c: usize, t: usize) -> Vec<f32> {
 
 #[test]
 fn streams_match_pytorch_and_the_whole_sequence_runs() {
-    let tmp = std::env::temp_dir().join(format!("stairnet-temporal-stream-{}", std::process::id()));
+    for (case, _, backbone) in CASES {
+        streams(case, backbone);
+    }
+}
+
+fn streams(case: &str, backbone: Backbone) {
+    let tmp = std::env::temp_dir().join(format!("stairnet-temporal-stream-{}-{case}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
-    let file = joined_weights(&tmp);
-    let io = WeightFile::read(&fixtures().join(CASE).join("io.safetensors")).unwrap();
+    let file = joined_weights(case, &tmp);
+    let io = WeightFile::read(&fixtures().join(case).join("io.safetensors")).unwrap();
     let input = io.get("input").unwrap();
     let x = Tensor::new(input.shape.clone(), input.to_f32().unwrap()).unwrap();
     let (n, t_len, classes) = (x.shape()[0], x.shape()[1], 4);
     let opts = SessionOptions { threads: 1, ..Default::default() };
 
     // seq2seq streams recurrently: after frame t, step t of the whole sequence.
-    let seq = Arc::new(
-        build_mobilenetv2_lstm(&file, "mobilenetv2_100_lstm", Some(Mode::Seq2Seq), Isa::detect()).unwrap(),
-    );
+    let arch = file.metadata()["arch"].clone();
+    let seq = Arc::new(build_lstm(&file, &arch, backbone, Some(Mode::Seq2Seq), Isa::detect()).unwrap());
     let want = io.get("output_seq2seq").unwrap().to_f32().unwrap();
     let whole = seq.session(opts).unwrap().run(&x).unwrap();
     let mut st = seq.stream(opts).unwrap();

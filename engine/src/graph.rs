@@ -184,7 +184,16 @@ impl Graph {
                     crate::Error::internal(format!("extract: {} reads a value outside the range", node.name))
                 })?);
             }
-            let out = g.push(node.name.clone(), node.op.clone(), inputs);
+            let mut op = node.op.clone();
+            for r in op.value_refs() {
+                *r = *map.get(r).ok_or_else(|| {
+                    crate::Error::internal(format!(
+                        "extract: {} refers to a value outside the range",
+                        node.name
+                    ))
+                })?;
+            }
+            let out = g.push(node.name.clone(), op, inputs);
             map.insert(node.output, out);
         }
         let out =

@@ -42,6 +42,7 @@ pub const ARCHITECTURES: &[&str] = &[
     "mobilevit_xs",
     "mobilevit_s",
     "mobilenetv2_100_lstm",
+    "mobilevit_xxs_lstm",
 ];
 
 /// The architecture to use: `arch` if given, else the file's `arch` metadata.
@@ -97,7 +98,10 @@ fn build_float(name: &str, file: &WeightFile, isa: Isa, opts: &BuildOptions) -> 
         }
         "mobilenetv1_025" => mobilenetv1::build(file, name, isa, opts.record_layers),
         "mobilevit_xxs" | "mobilevit_xs" | "mobilevit_s" => mobilevit::build(file, name, isa),
-        "mobilenetv2_100_lstm" => temporal::build_mobilenetv2_lstm(file, name, None, isa),
+        "mobilenetv2_100_lstm" => {
+            temporal::build_lstm(file, name, temporal::Backbone::MobileNetV2, None, isa)
+        }
+        "mobilevit_xxs_lstm" => temporal::build_lstm(file, name, temporal::Backbone::MobileVit, None, isa),
         _ => Err(Error::UnknownArch { name: name.to_string(), known: ARCHITECTURES.to_vec() }),
     }
 }

@@ -251,6 +251,21 @@ pub(crate) fn trunk(
     (pooled, features)
 }
 
+/// [`trunk`] on image value `x` of `g`, with a fresh builder: returns the reader, the graph,
+/// the pooled value and the feature count.
+pub(crate) fn trunk_on<'f>(
+    r: WeightReader<'f>,
+    g: Graph,
+    x: ValueId,
+    isa: Isa,
+    file: &WeightFile,
+    rename: &dyn Fn(&str) -> String,
+) -> (WeightReader<'f>, Graph, ValueId, Option<usize>) {
+    let mut b = Builder { r, g, isa, x, c: Some(3) };
+    let (pooled, features) = trunk(&mut b, file, rename);
+    (b.r, b.g, pooled, features)
+}
+
 #[cfg(test)]
 mod tests {
     use super::torchvision_name;

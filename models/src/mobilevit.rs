@@ -166,44 +166,19 @@ impl Builder<'_> {
 pub fn build(file: &WeightFile, arch: &str, isa: Isa) -> Result<Model, Error> {
     let r = WeightReader::new(file, arch, |n: &str| n.to_string())?;
     let bn_eps = r.bn_eps();
-    let ln_eps = match file.metadata().get("ln_eps") {
-        None => 1e-5,
-        Some(s) => match s.trim().parse::<f32>() {
-            Ok(v) if v.is_finite() && v > 0.0 => v,
-            _ => {
-                return Err(Error::InvalidConfig {
-                    key: "ln_eps".into(),
-                    reason: format!("{s:?} is not a positive finite number"),
-                })
-            }
-        },
-    };
-    let mut b = Builder { r, g: Graph::new(3), isa, x: Graph::INPUT, c: Some(3), ln_eps };
-    b.conv_bn("stem", 3, 2, false, End::Silu, None);
-    for (s, &blocks) in IR_BLOCKS.iter().enumerate() {
-        for j in 0..blocks {
-            let stride = if j == 0 && s > 0 { 2 } else { 1 };
-            b.ir_block(&format!("stages.{s}.{j}"), stride);
-        }
-        if s >= 2 {
-            b.mobilevit_block(&format!("stages.{s}.1"), DEPTHS[s - 2]);
-        }
-    }
-    b.conv_bn("final_conv", 1, 1, false, End::Silu, None);
-    let features = b.c;
-    let pooled = b.g.push("global_pool", Op::GlobalAvgPool(GlobalAvgPool), vec![b.x]);
-    let w = b.r.tensor("head.fc.weight", &[None, features]);
+    let (mut r, mut g, pooled, features) = trunk_on(r, Graph::new(3), Graph::INPUT, isa, file)?;
+    let w = r.tensor("head.fc.weight", &[None, features]);
     let classes =
-        w.as_ref().map(|(_, s)| s[0]).or(b.r.shape_of("head.fc.weight").and_then(|s| s.first().copied()));
-    let bias = b.r.tensor("head.fc.bias", &[classes]);
-    let usage = b.r.finish()?;
+        w.as_ref().map(|(_, s)| s[0]).or(r.shape_of("head.fc.weight").and_then(|s| s.first().copied()));
+    let bias = r.tensor("head.fc.bias", &[classes]);
+    let usage = r.finish()?;
     let (Some((w, shape)), Some((bias, _))) = (w, bias) else {
         return Err(Error::InvalidConfig { key: "head.fc".into(), reason: "unusable head".into() });
     };
     let (m, k) = (shape[0], shape[1]);
     let dense =
         Dense { k, m, weights: PackedB::pack_nk(isa, m, k, &w), bias, act: Activation::None, hybrid: None };
-    b.g.push("head.fc", Op::Dense(dense), vec![pooled]);
+    g.push("head.fc", Op::Dense(dense), vec![pooled]);
 
     let classes = crate::class_names(file, m)?;
     let normalization = match file.metadata().get("preprocess") {
@@ -223,5 +198,47 @@ pub fn build(file: &WeightFile, arch: &str, isa: Isa) -> Result<Model, Error> {
         file_weight_bytes: usage.file_bytes,
         bn_eps,
     };
-    Ok(Model::new(b.g, info, isa))
+    Ok(Model::new(g, info, isa))
+}
+
+/// Layer-norm epsilon from metadata `ln_eps` (default 1e-5).
+fn ln_eps(file: &WeightFile) -> Result<f32, Error> {
+    match file.metadata().get("ln_eps") {
+        None => Ok(1e-5),
+        Some(s) => match s.trim().parse::<f32>() {
+            Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+            _ => Err(Error::InvalidConfig {
+                key: "ln_eps".into(),
+                reason: format!("{s:?} is not a positive finite number"),
+            }),
+        },
+    }
+}
+
+/// Emits the MobileViT trunk on image value `x` of `g` (stem to `final_conv`, then global
+/// pooling) reading canonical names through `r`. Returns the reader, the graph, the pooled
+/// value (`[n, features]`) and the feature count (`None` if unusable).
+pub(crate) fn trunk_on<'f>(
+    r: WeightReader<'f>,
+    g: Graph,
+    x: ValueId,
+    isa: Isa,
+    file: &WeightFile,
+) -> Result<(WeightReader<'f>, Graph, ValueId, Option<usize>), Error> {
+    let ln_eps = ln_eps(file)?;
+    let mut b = Builder { r, g, isa, x, c: Some(3), ln_eps };
+    b.conv_bn("stem", 3, 2, false, End::Silu, None);
+    for (s, &blocks) in IR_BLOCKS.iter().enumerate() {
+        for j in 0..blocks {
+            let stride = if j == 0 && s > 0 { 2 } else { 1 };
+            b.ir_block(&format!("stages.{s}.{j}"), stride);
+        }
+        if s >= 2 {
+            b.mobilevit_block(&format!("stages.{s}.1"), DEPTHS[s - 2]);
+        }
+    }
+    b.conv_bn("final_conv", 1, 1, false, End::Silu, None);
+    let features = b.c;
+    let pooled = b.g.push("global_pool", Op::GlobalAvgPool(GlobalAvgPool), vec![b.x]);
+    Ok((b.r, b.g, pooled, features))
 }

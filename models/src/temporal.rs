@@ -7,7 +7,6 @@
 //! Input `[N, T, 3, H, W]` (frames oldest first). The frames are folded into the batch (a
 //! view), run through the backbone as `N·T` images, and unfolded into `[N, T, features]`.
 
-use crate::mobilenetv2::{trunk, Builder};
 use stairnet_engine::graph::{Dense, Graph, Op, SlotShape};
 use stairnet_engine::image_input::Normalization;
 use stairnet_engine::op::last_step::LastStep;
@@ -52,10 +51,30 @@ fn file_name(canonical: &str) -> String {
     }
 }
 
+/// The per-frame backbone of a temporal model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backbone {
+    /// timm MobileNetV2, any width (`mobilenetv2_100_lstm`).
+    MobileNetV2,
+    /// timm MobileViT XXS / XS / S (`mobilevit_xxs_lstm`).
+    MobileVit,
+}
+
 /// Builds `mobilenetv2_100_lstm` (any backbone width) in `mode` (`None`: from metadata).
 pub fn build_mobilenetv2_lstm(
     file: &WeightFile,
     arch: &str,
+    mode: Option<Mode>,
+    isa: Isa,
+) -> Result<Model, Error> {
+    build_lstm(file, arch, Backbone::MobileNetV2, mode, isa)
+}
+
+/// Builds a backbone + LSTM + fc model in `mode` (`None`: from metadata).
+pub fn build_lstm(
+    file: &WeightFile,
+    arch: &str,
+    backbone: Backbone,
     mode: Option<Mode>,
     isa: Isa,
 ) -> Result<Model, Error> {
@@ -70,25 +89,27 @@ pub fn build_mobilenetv2_lstm(
     let frames =
         Reshape { layout: Layout::Nhwc, dims: vec![Dim::Rest, Dim::Input(2), Dim::Input(3), Dim::Input(4)] };
     let frames = g.push("frames", Op::Reshape(frames), vec![clip]);
-    let mut b = Builder { r, g, isa, x: frames, c: Some(3) };
-    let (pooled, features) = trunk(&mut b, file, &file_name);
+    let (mut r, mut g, pooled, features) = match backbone {
+        Backbone::MobileNetV2 => crate::mobilenetv2::trunk_on(r, g, frames, isa, file, &file_name),
+        Backbone::MobileVit => crate::mobilevit::trunk_on(r, g, frames, isa, file)?,
+    };
     let seq = Reshape { layout: Layout::Ntc, dims: vec![Dim::GraphBatch, Dim::Rest, Dim::Input(1)] };
-    let mut x = b.g.push("sequence", Op::Reshape(seq), vec![pooled]);
+    let mut x = g.push("sequence", Op::Reshape(seq), vec![pooled]);
     let mut width = features;
     let mut layers = 0;
     while file.get(&format!("lstm.weight_ih_l{layers}")).is_some() {
         let k = layers;
         let hidden = file.get(&format!("lstm.weight_hh_l{k}")).and_then(|t| t.shape.get(1).copied());
         let g4 = hidden.map(|h| 4 * h);
-        let w_ih = b.r.tensor(&format!("lstm.weight_ih_l{k}"), &[g4, width]);
-        let w_hh = b.r.tensor(&format!("lstm.weight_hh_l{k}"), &[g4, hidden]);
-        let b_ih = b.r.tensor(&format!("lstm.bias_ih_l{k}"), &[g4]);
-        let b_hh = b.r.tensor(&format!("lstm.bias_hh_l{k}"), &[g4]);
+        let w_ih = r.tensor(&format!("lstm.weight_ih_l{k}"), &[g4, width]);
+        let w_hh = r.tensor(&format!("lstm.weight_hh_l{k}"), &[g4, hidden]);
+        let b_ih = r.tensor(&format!("lstm.bias_ih_l{k}"), &[g4]);
+        let b_hh = r.tensor(&format!("lstm.bias_hh_l{k}"), &[g4]);
         match (w_ih, w_hh, b_ih, b_hh, width, hidden) {
             (Some(wi), Some(wh), Some(bi), Some(bh), Some(i), Some(h)) => {
                 let weights = PackedLstm::pack(isa, i, h, &wi.0, &wh.0, &bi.0, &bh.0)
                     .ok_or_else(|| Error::internal("LSTM lengths checked by the reader"))?;
-                x = b.g.push(
+                x = g.push(
                     format!("lstm.l{k}"),
                     Op::Lstm(Lstm { weights: std::sync::Arc::new(weights), state: None }),
                     vec![x],
@@ -106,31 +127,41 @@ pub fn build_mobilenetv2_lstm(
         });
     }
     let head_in = match mode {
-        Mode::Seq2One => b.g.push("last_step", Op::LastStep(LastStep), vec![x]),
+        Mode::Seq2One => g.push("last_step", Op::LastStep(LastStep), vec![x]),
         Mode::Seq2Seq => x,
     };
-    let head = b.r.linear("fc", width, "lstm");
-    let usage = b.r.finish()?;
+    let head = r.linear("fc", width, "lstm");
+    let usage = r.finish()?;
     let Some((w, shape, bias)) = head else {
         return Err(Error::InvalidConfig { key: "fc".into(), reason: "unusable head".into() });
     };
     let (m, k) = (shape[0], shape[1]);
     let dense =
         Dense { k, m, weights: PackedB::pack_nk(isa, m, k, &w), bias, act: Activation::None, hybrid: None };
-    b.g.push("fc", Op::Dense(dense), vec![head_in]);
+    g.push("fc", Op::Dense(dense), vec![head_in]);
     let window = window_of(file)?;
     let info = ModelInfo {
         arch: arch.to_string(),
         classes: crate::class_names(file, m)?,
-        default_input: (224, 224),
-        normalization: Normalization::IMAGENET,
+        default_input: match backbone {
+            Backbone::MobileNetV2 => (224, 224),
+            Backbone::MobileVit => (256, 256),
+        },
+        normalization: match file.metadata().get("preprocess") {
+            None if backbone == Backbone::MobileVit => Normalization::ZeroOne,
+            None => Normalization::IMAGENET,
+            Some(s) => Normalization::from_name(s).ok_or_else(|| Error::InvalidConfig {
+                key: "preprocess".into(),
+                reason: format!("unknown preprocessing {s:?} (imagenet, keras, zero_one)"),
+            })?,
+        },
         params: usage.params,
         bn_running_stats: usage.bn_running_stats,
         file_weight_bytes: usage.file_bytes,
         bn_eps,
     };
-    let spec = stream_spec(&b.g, &info, isa, mode, window, features)?;
-    Ok(Model::new(b.g, info, isa).with_stream(spec))
+    let spec = stream_spec(&g, &info, isa, mode, window, features)?;
+    Ok(Model::new(g, info, isa).with_stream(spec))
 }
 
 /// Metadata `window`: frames a sequence-to-one stream sees (default 5, the paper's length).

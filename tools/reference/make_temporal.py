@@ -5,8 +5,8 @@ The model is the PyTorch module a lab trains (ARCHITECTURES.md section 6):
 `backbone` = timm MobileNetV2 (`num_classes=0`) applied to every frame, `lstm` =
 `nn.LSTM(features, hidden, num_layers, batch_first=True)`, `fc` = `nn.Linear`; its
 `state_dict()` is what `save_file` writes. To stay inside the fixture budget the
-backbone is the committed `mnv2_timm_w035_64x48_b2_f32` weights (timm names, its
-classifier dropped), so the case directory stores only `head.safetensors` (the `lstm.*`
+backbone is a committed fixture's weights (`mnv2_timm_w035_64x48_b2_f32`, `mvit_xxs_256_f16`;
+timm names, the classifier dropped), so the case directory stores only `head.safetensors` (the `lstm.*`
 and `fc.*` tensors, F16 values) and `io.safetensors`; the test joins the two under
 `backbone.` exactly as `model.state_dict()` names them.
 
@@ -34,12 +34,18 @@ import common  # noqa: E402
 import mobilenetv2 as mv  # noqa: E402
 
 FAMILY = "temporal"
-BACKBONE_CASE = "mnv2_timm_w035_64x48_b2_f32"
-CASE = dict(name="tmp_mnv2_w035_lstm_48x40_t5_b2", n=2, t=5, hw=(48, 40), hidden=24, layers=2,
-            classes=4, seed=3101, input_seed=3102,
-            covers="MobileNetV2 (timm, width 0.35) + 2-layer LSTM (hidden 24) + fc over 5 frames of "
-                   "48x40, batch 2: frames folded into the batch, the LSTM over every step, "
-                   "seq2one (last step) and seq2seq (every step) heads from one state_dict")
+CASES = [
+    dict(name="tmp_mnv2_w035_lstm_48x40_t5_b2", arch="mobilenetv2_100_lstm",
+         backbone_case="mnv2_timm_w035_64x48_b2_f32", n=2, t=5, hw=(48, 40), hidden=24, layers=2,
+         classes=4, seed=3101, input_seed=3102,
+         covers="MobileNetV2 (timm, width 0.35) + 2-layer LSTM (hidden 24) + fc over 5 frames of "
+                "48x40, batch 2: frames folded into the batch, the LSTM over every step, "
+                "seq2one (last step) and seq2seq (every step) heads from one state_dict"),
+    dict(name="tmp_mvit_xxs_lstm_64_t5", arch="mobilevit_xxs_lstm", backbone_case="mvit_xxs_256_f16",
+         n=1, t=5, hw=(64, 64), hidden=16, layers=1, classes=4, seed=3201, input_seed=3202,
+         covers="MobileViT-XXS (timm) + LSTM (hidden 16) + fc over 5 frames of 64x64 ([0, 1] "
+                "inputs), batch 1: the transformer backbone per frame under backbone."),
+]
 
 
 class TemporalLstm(nn.Module):
@@ -59,16 +65,17 @@ class TemporalLstm(nn.Module):
                 "output_seq2seq": self.fc(y), "output_seq2one_prefix": prefix}
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--out", type=Path, default=common.FIXTURES)
-    args = ap.parse_args()
-    common.check_versions(strict=True)
+def make_case(out: Path, c: dict) -> dict:
     common.setup_determinism()
-    c = CASE
-    sd, _ = common.load_safetensors(args.out / BACKBONE_CASE / "weights.safetensors")
-    backbone_sd = {k: v.float() for k, v in sd.items() if not k.startswith("classifier.")}
-    backbone = mv.build_timm(0.35, 0)
+    sd, _ = common.load_safetensors(out / c["backbone_case"] / "weights.safetensors")
+    head_names = ("classifier.", "head.fc.")
+    backbone_sd = {k: v.float() for k, v in sd.items() if not k.startswith(head_names)}
+    if c["arch"] == "mobilevit_xxs_lstm":
+        import timm
+
+        backbone = timm.create_model("mobilevit_xxs", pretrained=False, num_classes=0)
+    else:
+        backbone = mv.build_timm(0.35, 0)
     backbone.load_state_dict(backbone_sd, strict=True)
     features = backbone.num_features
     torch.manual_seed(c["seed"])
@@ -87,20 +94,29 @@ def main() -> int:
     model.load_state_dict({**{f"backbone.{k}": v for k, v in backbone_sd.items()}, **exact}, strict=True)
     model.eval()
     n, t, (h, w) = c["n"], c["t"], c["hw"]
-    x = common.make_images(c["input_seed"], n * t, h, w).view(n, t, 3, h, w)
+    make = common.make_images_zero_one if c["arch"] == "mobilevit_xxs_lstm" else common.make_images
+    x = make(c["input_seed"], n * t, h, w).view(n, t, 3, h, w)
     with torch.no_grad():
-        out = model(x)
-    case_dir = args.out / c["name"]
-    meta = {"arch": "mobilenetv2_100_lstm", "classes": "LG,LG-IS,IS,IS-LG", "mode": "seq2one",
-            "backbone": BACKBONE_CASE}
+        res = model(x)
+    case_dir = out / c["name"]
+    meta = {"arch": c["arch"], "classes": "LG,LG-IS,IS,IS-LG", "mode": "seq2one",
+            "backbone": c["backbone_case"]}
     common.save_safetensors(case_dir / "head.safetensors", stored, meta)
-    io = {"input": x.contiguous(), **{k: v.contiguous() for k, v in out.items()}}
+    io = {"input": x.contiguous(), **{k: v.contiguous() for k, v in res.items()}}
     common.save_safetensors(case_dir / "io.safetensors", io)
-    for k, v in out.items():
+    for k, v in res.items():
         print(f"  {k} {tuple(v.shape)} max|.| {v.abs().max():.4g}")
-    common.update_manifest(FAMILY, [dict(family=FAMILY, name=c["name"], covers=c["covers"],
-                                         bytes=common.dir_size(case_dir))], manifest=args.out / "cases.json")
     print(f"{c['name']}: {common.dir_size(case_dir)} bytes")
+    return dict(family=FAMILY, name=c["name"], covers=c["covers"], bytes=common.dir_size(case_dir))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, default=common.FIXTURES)
+    args = ap.parse_args()
+    common.check_versions(strict=True)
+    cases = [make_case(args.out, c) for c in CASES]
+    common.update_manifest(FAMILY, cases, manifest=args.out / "cases.json")
     return 0
 
 

@@ -51,6 +51,10 @@ impl OpDef for Concat {
         0
     }
 
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }

@@ -267,6 +267,10 @@ impl OpDef for Conv {
         self.weights.bytes() + 4 * self.bias.len()
     }
 
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
+    }
+
     fn window(&self) -> Option<Window> {
         Some(Window { kernel: self.kernel, stride: self.stride })
     }

@@ -77,6 +77,10 @@ impl OpDef for Dense {
         4 * self.bias.len() + self.hybrid.as_ref().map_or(4 * self.weights.data.len(), |h| h.bytes())
     }
 
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }

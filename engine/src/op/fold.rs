@@ -48,6 +48,10 @@ impl OpDef for Fold2x2 {
         0
     }
 
+    fn value_refs(&mut self) -> Vec<&mut ValueId> {
+        vec![&mut self.like]
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }

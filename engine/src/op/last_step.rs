@@ -40,6 +40,10 @@ impl OpDef for LastStep {
         0
     }
 
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }

@@ -56,6 +56,10 @@ impl OpDef for LayerNorm {
         4 * (self.gamma.len() + self.beta.len())
     }
 
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }

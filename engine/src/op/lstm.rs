@@ -77,6 +77,10 @@ impl OpDef for Lstm {
         self.weights.bytes()
     }
 
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }

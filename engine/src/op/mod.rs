@@ -176,6 +176,9 @@ pub trait OpDef {
     fn packed_bytes(&self) -> usize;
     /// Kernel window, for convolution-like ops.
     fn window(&self) -> Option<Window>;
+    /// The values this op refers to besides its inputs (a resize or fold target), so a
+    /// graph transformation can renumber them.
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId>;
     /// Runs the step. Errors only on a broken invariant ([`Error::Internal`]).
     fn run(&self, geom: &Self::Geom, io: Io<'_>, cx: &RunCx<'_>) -> Result<(), Error>;
 }
@@ -224,6 +227,11 @@ macro_rules! op_list {
             /// See [`OpDef::packed_bytes`].
             pub fn packed_bytes(&self) -> usize {
                 match self { $(Op::$variant(o) => o.packed_bytes(),)* }
+            }
+
+            /// See [`OpDef::value_refs`].
+            pub fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+                match self { $(Op::$variant(o) => o.value_refs(),)* }
             }
 
             /// See [`OpDef::window`].

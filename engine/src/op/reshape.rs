@@ -95,6 +95,10 @@ impl OpDef for Reshape {
         0
     }
 
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }

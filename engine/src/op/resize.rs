@@ -67,6 +67,13 @@ impl OpDef for Resize {
         0
     }
 
+    fn value_refs(&mut self) -> Vec<&mut ValueId> {
+        match &mut self.0 {
+            ResizeTo::Like(v) => vec![v],
+            ResizeTo::EvenCeil => Vec::new(),
+        }
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }

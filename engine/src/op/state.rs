@@ -53,6 +53,10 @@ impl OpDef for StateRead {
         0
     }
 
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }
@@ -93,6 +97,10 @@ impl OpDef for StateWrite {
 
     fn packed_bytes(&self) -> usize {
         0
+    }
+
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
     }
 
     fn window(&self) -> Option<Window> {

@@ -49,6 +49,10 @@ impl OpDef for Unfold2x2 {
         0
     }
 
+    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+        Vec::new()
+    }
+
     fn window(&self) -> Option<Window> {
         None
     }
