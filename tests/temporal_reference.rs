@@ -245,3 +245,39 @@ fn streams(case: &str, backbone: Backbone) {
     assert_eq!(Some(again), first);
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+#[test]
+fn streams_on_one_shared_model_in_parallel_match_one_at_a_time() {
+    let tmp = std::env::temp_dir().join(format!("stairnet-temporal-par-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let (case, _, _) = CASES[0];
+    let file = joined_weights(case, &tmp);
+    let io = WeightFile::read(&fixtures().join(case).join("io.safetensors")).unwrap();
+    let input = io.get("input").unwrap();
+    let x = Tensor::new(input.shape.clone(), input.to_f32().unwrap()).unwrap();
+    let model = Arc::new(build(None, &file, &BuildOptions::default()).unwrap());
+    let opts = SessionOptions { threads: 1, ..Default::default() };
+    // Video v: the clip's frames in a rotated order.
+    let video = |v: usize| -> Vec<Tensor> { (0..12).map(|i| frame(&x, (i + v) % 5)).collect() };
+    let alone: Vec<Vec<Tensor>> = (0..3)
+        .map(|v| {
+            let mut st = model.stream(opts).unwrap();
+            video(v).iter().map(|f| st.push(f).unwrap()).collect()
+        })
+        .collect();
+    let together: Vec<Vec<Tensor>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..3)
+            .map(|v| {
+                let model = Arc::clone(&model);
+                s.spawn(move || {
+                    let mut st = model.stream(opts).unwrap();
+                    video(v).iter().map(|f| st.push(f).unwrap()).collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(alone, together);
+    assert_ne!(alone[0], alone[1], "the videos differ");
+    std::fs::remove_dir_all(&tmp).ok();
+}
