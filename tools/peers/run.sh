@@ -51,12 +51,12 @@ elif [[ $mode == head ]]; then
     fi
     target=${STAIRNET_PEER_TARGET:-${TMPDIR:-/tmp}/stairnet-peers/target}
     echo "run.sh: building HEAD $sha in $src (target $target)" >&2
-    (cd "$src" && CARGO_TARGET_DIR=$target cargo build --release -q -p stairnet-tools)
+    (cd "$src" && CARGO_TARGET_DIR=$target cargo build --release -q --bin stairnet)
     bin=$target/release/stairnet
     commit="$sha (clean HEAD, cargo build --release)"
 else
-    echo "run.sh: cargo build --release -p stairnet-tools (work tree)" >&2
-    cargo build --release -q -p stairnet-tools
+    echo "run.sh: cargo build --release --bin stairnet (work tree)" >&2
+    cargo build --release -q --bin stairnet
     bin=$repo/target/release/stairnet
     dirty=$(git status --porcelain --untracked-files=normal -- Cargo.toml Cargo.lock src ops engine models tools/src | wc -l)
     if ((dirty)); then

@@ -6,7 +6,7 @@
 # 1. trains mobilenetv2_100 (224x224) and mobilenetv1_025 (96x96) on the procedural 4-class
 #    terrain task into DIR, unless DIR already holds all six files (then they are reused);
 #    about 10 minutes per model on 2 cores;
-# 2. cargo build --release -p stairnet-tools;
+# 2. cargo build --release --bin stairnet;
 # 3. target/release/stairnet quant-report --dataset DIR --output DIR/report.md
 #    (f16 / dynamic-int8 / int16x8 / int8 vs float32: top-1 agreement, logit SQNR, latency).
 #
@@ -34,6 +34,6 @@ else
 fi
 
 cd "$repo"
-cargo build --release -p stairnet-tools
+cargo build --release --bin stairnet
 target/release/stairnet quant-report --dataset "$dir" --output "$dir/report.md"
 echo "== wrote $dir/report.md" >&2

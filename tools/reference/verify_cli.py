@@ -6,7 +6,7 @@ torchvision `mobilenet_v2` layouts; seed from --seed or the clock), writes them
 with the requested storage dtypes plus an input file (tensor `input`, f32 NCHW)
 to a temporary directory, runs
 
-    cargo run --release -q -p stairnet-tools --bin stairnet -- \
+    cargo run --release -q --bin stairnet -- \
         run [--arch A] --weights W --input X --output Y
 
 reads tensor `output` (f32 [N, classes]) from Y and compares it with the
@@ -74,7 +74,7 @@ def cli_command(args, arch: str | None, w: Path, x: Path, y: Path) -> list[str]:
     if args.cli:
         base = [str(Path(args.cli))]
     else:
-        base = ["cargo", "run", "--release", "-q", "-p", "stairnet-tools", "--bin", "stairnet", "--"]
+        base = ["cargo", "run", "--release", "-q", "--bin", "stairnet", "--"]
     cmd = base + ["run"]
     if arch is not None:
         cmd += ["--arch", arch]

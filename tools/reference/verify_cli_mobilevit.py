@@ -8,7 +8,7 @@ f32 NCHW in [0, 1], i.e. already preprocessed x/255) to a temporary directory, r
 
     target/release/stairnet run --weights W --input X --output Y      [--arch A with --pass-arch]
 
-(or `cargo run --release -q -p stairnet-tools --bin stairnet --` when there is no release
+(or `cargo run --release -q --bin stairnet --` when there is no release
 binary, or --cli PATH), reads tensor `output` (f32 [N, 4]) from Y and compares it with the
 reference = float64 forward of exactly the stored weight values:
 pass if max|ours - ref| <= 1e-4 * max|ref| and the argmax of every item agrees.
@@ -79,7 +79,7 @@ def cli_command(args, arch: str, w: Path, x: Path, y: Path) -> list[str]:
     elif (common.REPO_ROOT / "target" / "release" / "stairnet").exists():
         base = [str(common.REPO_ROOT / "target" / "release" / "stairnet")]
     else:
-        base = ["cargo", "run", "--release", "-q", "-p", "stairnet-tools", "--bin", "stairnet", "--"]
+        base = ["cargo", "run", "--release", "-q", "--bin", "stairnet", "--"]
     cmd = base + ["run"]
     if args.pass_arch:
         cmd += ["--arch", arch]

@@ -94,7 +94,7 @@ def make_model(spec: dict, verbose: bool = True) -> dict:
 
 def cli_command(args, w: Path, x: Path, y: Path) -> list[str]:
     if args.cargo:
-        base = ["cargo", "run", "--release", "-q", "-p", "stairnet-tools", "--bin", "stairnet", "--"]
+        base = ["cargo", "run", "--release", "-q", "--bin", "stairnet", "--"]
     else:
         base = [str(args.cli)]
     return base + ["run", "--weights", str(w), "--input", str(x), "--output", str(y)]

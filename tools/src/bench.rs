@@ -2,9 +2,9 @@
 
 use crate::cli::{parse_isa, CliError};
 use serde_json::json;
-use stairnet::engine::weight_file::WeightFile;
-use stairnet::engine::{SessionOptions, Tensor};
-use stairnet::models;
+use stairnet_engine::weight_file::WeightFile;
+use stairnet_engine::{SessionOptions, Tensor};
+use stairnet_models as models;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -106,8 +106,8 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
         // Each format against the peak of the instructions its kernels use: FMA for float
         // formats, the AVX2 int16-pair multiply-add for the integer ones (on AVX2 machines).
         let peak = match precision {
-            "f32" | "f16" => stairnet::ops::peak::f32_fma_gmacs(model.isa()).map(|p| (p, "FMA")),
-            "int8" | "int16x8" => stairnet::ops::peak::i8_madd_gmacs(model.isa()).map(|p| (p, "vpmaddwd")),
+            "f32" | "f16" => stairnet_ops::peak::f32_fma_gmacs(model.isa()).map(|p| (p, "FMA")),
+            "int8" | "int16x8" => stairnet_ops::peak::i8_madd_gmacs(model.isa()).map(|p| (p, "vpmaddwd")),
             _ => None,
         };
         print_profile(&mut session, &x, a.runs.min(50), peak)?;
@@ -159,12 +159,12 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
 /// the measured one-thread peak of the format's multiply-accumulate instruction and its name
 /// (`threads` cores' worth).
 fn print_profile(
-    session: &mut stairnet::engine::Session,
+    session: &mut stairnet_engine::Session,
     x: &Tensor,
     runs: usize,
     peak: Option<(f64, &str)>,
 ) -> Result<(), CliError> {
-    let mut all: Vec<Vec<stairnet::engine::ProfileRow>> = Vec::new();
+    let mut all: Vec<Vec<stairnet_engine::ProfileRow>> = Vec::new();
     for _ in 0..runs.max(1) {
         all.push(session.profile(x)?);
     }

@@ -3,10 +3,10 @@
 use crate::{bench, demo, quantize, report};
 use clap::{Parser, Subcommand};
 use serde_json::json;
-use stairnet::engine::image_input::{self, ImageLimits, Normalization};
-use stairnet::engine::weight_file::{self, DType, WeightFile};
-use stairnet::engine::{Model, NonFinitePolicy, SessionOptions, Tensor};
-use stairnet::models::{self, BuildOptions};
+use stairnet_engine::image_input::{self, ImageLimits, Normalization};
+use stairnet_engine::weight_file::{self, DType, WeightFile};
+use stairnet_engine::{Model, NonFinitePolicy, SessionOptions, Tensor};
+use stairnet_models::{self as models, BuildOptions};
 use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -22,8 +22,8 @@ impl fmt::Display for CliError {
     }
 }
 
-impl From<stairnet::engine::Error> for CliError {
-    fn from(e: stairnet::engine::Error) -> Self {
+impl From<stairnet_engine::Error> for CliError {
+    fn from(e: stairnet_engine::Error) -> Self {
         CliError(e.to_string())
     }
 }
@@ -150,7 +150,7 @@ pub fn main() -> Result<(), CliError> {
 pub fn parse_isa(isa: Option<&str>) -> Result<BuildOptions, CliError> {
     let mut opts = BuildOptions::default();
     if let Some(s) = isa {
-        opts.isa = stairnet::ops::Isa::from_suffix(s)
+        opts.isa = stairnet_ops::Isa::from_suffix(s)
             .ok_or_else(|| CliError(format!("unknown --isa `{s}` (scalar, wide, avx2, avx512)")))?;
     }
     Ok(opts)
@@ -238,7 +238,7 @@ fn classify(
         let x = Tensor::new(vec![1, 3, h, w], chw)?;
         let logits = session.run(&x)?;
         let mut probs = logits.data().to_vec();
-        stairnet::ops::f32::softmax::softmax_inplace(&mut probs);
+        stairnet_ops::f32::softmax::softmax_inplace(&mut probs);
         let (best, _) =
             probs
                 .iter()

@@ -2,9 +2,9 @@
 //! run and compared with the PyTorch reference.
 
 use crate::cli::{read_input, CliError};
-use stairnet::engine::weight_file::WeightFile;
-use stairnet::engine::{SessionOptions, Tensor};
-use stairnet::models::{self, BuildOptions};
+use stairnet_engine::weight_file::WeightFile;
+use stairnet_engine::{SessionOptions, Tensor};
+use stairnet_models::{self as models, BuildOptions};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;

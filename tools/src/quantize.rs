@@ -2,14 +2,14 @@
 
 use crate::cli::{parse_isa, CliError};
 use clap::Args;
-use stairnet::engine::image_input::{self, ImageLimits};
-use stairnet::engine::quant::calibrate::{calibrate, Method};
-use stairnet::engine::quant::write::{quantized_tensors, write_quantized, OwnedTensor};
-use stairnet::engine::quant::QFormat;
-use stairnet::engine::weight_file::{DType, WeightFile};
-use stairnet::engine::{Error, Model, Tensor};
-use stairnet::models;
-use stairnet::ops::quant::Rounding;
+use stairnet_engine::image_input::{self, ImageLimits};
+use stairnet_engine::quant::calibrate::{calibrate, Method};
+use stairnet_engine::quant::write::{quantized_tensors, write_quantized, OwnedTensor};
+use stairnet_engine::quant::QFormat;
+use stairnet_engine::weight_file::{DType, WeightFile};
+use stairnet_engine::{Error, Model, Tensor};
+use stairnet_models as models;
+use stairnet_ops::quant::Rounding;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -151,7 +151,7 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
     let mut opts = parse_isa(None)?;
     opts.record_layers = true;
     let file = WeightFile::read(&a.weights)?;
-    if stairnet::engine::quant::QFormat::of_file(&file)?.is_some() {
+    if stairnet_engine::quant::QFormat::of_file(&file)?.is_some() {
         return Err(CliError(format!(
             "{} is already quantized; quantize the float weights",
             a.weights.display()

@@ -1,7 +1,7 @@
 //! Seeded random weights for benchmarking without a weight file.
 
 use crate::cli::CliError;
-use stairnet::engine::weight_file::WeightFile;
+use stairnet_engine::weight_file::WeightFile;
 use std::collections::HashMap;
 
 /// A small deterministic generator (SplitMix64).
@@ -21,8 +21,8 @@ impl Rng {
 /// Random weights (F32) for `arch` with plausible batch-norm statistics.
 pub fn random_weights(arch: &str, seed: u64) -> Result<WeightFile, CliError> {
     let shapes = match arch {
-        "mobilenetv2_100" => stairnet::models::mobilenetv2::timm_state_dict_shapes(4),
-        "mobilenetv1_025" => stairnet::models::mobilenetv1::timm_state_dict_shapes(4),
+        "mobilenetv2_100" => stairnet_models::mobilenetv2::timm_state_dict_shapes(4),
+        "mobilenetv1_025" => stairnet_models::mobilenetv1::timm_state_dict_shapes(4),
         _ => {
             return Err(CliError(format!(
                 "no random weights for `{arch}`: pass --weights (random weights exist for mobilenetv2_100, mobilenetv1_025)"

@@ -5,14 +5,14 @@
 //! float32, and batch-1 latency at 1 and 2 threads.
 
 use crate::cli::{parse_isa, CliError};
-use stairnet::engine::image_input::Normalization;
-use stairnet::engine::quant::calibrate::{calibrate, Method};
-use stairnet::engine::quant::write::{quantized_tensors, write_quantized};
-use stairnet::engine::quant::QFormat;
-use stairnet::engine::weight_file::WeightFile;
-use stairnet::engine::{Model, SessionOptions, Tensor};
-use stairnet::models;
-use stairnet::ops::quant::Rounding;
+use stairnet_engine::image_input::Normalization;
+use stairnet_engine::quant::calibrate::{calibrate, Method};
+use stairnet_engine::quant::write::{quantized_tensors, write_quantized};
+use stairnet_engine::quant::QFormat;
+use stairnet_engine::weight_file::WeightFile;
+use stairnet_engine::{Model, SessionOptions, Tensor};
+use stairnet_models as models;
+use stairnet_ops::quant::Rounding;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;

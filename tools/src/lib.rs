@@ -1,4 +1,6 @@
-//! `stairnet`: run, classify, inspect and benchmark StairNet models.
+//! The `stairnet` command-line tool: run, classify, inspect and benchmark StairNet models.
+//!
+//! The binary itself is the root package's `stairnet` bin (feature `cli`), which calls [`main`].
 
 mod bench;
 mod cli;
@@ -21,7 +23,9 @@ macro_rules! outln {
     }};
 }
 
-fn main() -> ExitCode {
+/// Parses the command line, runs the command and maps an error to one line on stderr and
+/// exit status 1.
+pub fn main() -> ExitCode {
     match cli::main() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
