@@ -73,6 +73,7 @@ pub fn build(arch: Option<&str>, file: &WeightFile, opts: &BuildOptions) -> Resu
             ),
         });
     }
+    check_variant(name, file)?;
     build_float(name, file, isa, opts)?.with_format(file, format)
 }
 
@@ -87,6 +88,58 @@ pub const CONV_ARCHS: &[&str] = &[
     "mobilenet_v2",
     "mobilenetv1_025",
 ];
+
+/// Named variants of one family: (name, output channels of `tensor`, what the name means).
+struct Variants {
+    tensor: &'static str,
+    names: &'static [(&'static str, usize, &'static str)],
+}
+
+/// timm MobileNetV2 widths, told apart by the last block's projection (320 x width, rounded
+/// as timm rounds channels).
+const MOBILENETV2_WIDTHS: Variants = Variants {
+    tensor: "blocks.6.0.conv_pwl.weight",
+    names: &[
+        ("mobilenetv2_035", 112, "width 0.35"),
+        ("mobilenetv2_050", 160, "width 0.5"),
+        ("mobilenetv2_075", 240, "width 0.75"),
+        ("mobilenetv2_100", 320, "width 1.0"),
+        ("mobilenetv2_140", 448, "width 1.4"),
+    ],
+};
+
+/// timm MobileViT sizes, told apart by the final 1x1 convolution.
+const MOBILEVIT_SIZES: Variants = Variants {
+    tensor: "final_conv.conv.weight",
+    names: &[
+        ("mobilevit_xxs", 320, "size XXS"),
+        ("mobilevit_xs", 384, "size XS"),
+        ("mobilevit_s", 640, "size S"),
+    ],
+};
+
+/// Checks that a named variant (`mobilenetv2_050`, `mobilevit_xs`, ...) matches the width
+/// of the weights when the weights are another named variant of the same family. Widths
+/// that are no named variant load under any name of the family; a missing tensor is left to
+/// the builder, which reports every problem at once.
+fn check_variant(name: &str, file: &WeightFile) -> Result<(), Error> {
+    let family =
+        [&MOBILENETV2_WIDTHS, &MOBILEVIT_SIZES].into_iter().find(|v| v.names.iter().any(|n| n.0 == name));
+    let Some(v) = family else { return Ok(()) };
+    let Some(found) = file.get(v.tensor).and_then(|t| t.shape.first().copied()) else { return Ok(()) };
+    let Some(&(_, want, meaning)) = v.names.iter().find(|n| n.0 == name) else { return Ok(()) };
+    match v.names.iter().find(|n| n.1 == found) {
+        Some(&(other, _, found_meaning)) if found != want => Err(Error::InvalidConfig {
+            key: "arch".into(),
+            reason: format!(
+                "{name} is {meaning} ({want} channels in {}), but the weights are {found_meaning} \
+                 ({found} channels): they are {other}",
+                v.tensor
+            ),
+        }),
+        _ => Ok(()),
+    }
+}
 
 fn build_float(name: &str, file: &WeightFile, isa: Isa, opts: &BuildOptions) -> Result<Model, Error> {
     match name {
