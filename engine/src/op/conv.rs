@@ -77,10 +77,11 @@ impl ConvWeights {
         }
     }
 
-    /// Bytes the packed weights hold in memory.
+    /// Bytes the packed weights hold in memory (alignment padding not counted, so the figure
+    /// is the same on every run).
     pub fn bytes(&self) -> usize {
         match self {
-            ConvWeights::Pointwise(p) => 4 * p.data.len(),
+            ConvWeights::Pointwise(p) => 4 * (p.data.len() - p.offset()),
             ConvWeights::Depthwise(p) => 4 * p.data.len(),
             ConvWeights::General(p) => 4 * p.data.len(),
             ConvWeights::Hybrid(h) => h.bytes(),
