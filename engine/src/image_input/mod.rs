@@ -58,15 +58,22 @@
 //!
 //! Nothing here panics on malformed input and nothing uses `catch_unwind`; every failure is an
 //! [`ImageError`].
+//!
+//! The decoders (`decode_image`, `read_image`, `load_batch`) need the default cargo feature
+//! `image`; without it, detection, [`DecodedImage::from_rgb_f32`] and [`preprocess`] remain
+//! (for callers that decode pixels themselves).
 
 use std::fmt;
+#[cfg(feature = "image")]
 use std::path::Path;
 
+#[cfg(feature = "image")]
 mod decode;
 mod detect;
 pub mod resize;
 mod structure;
 
+#[cfg(feature = "image")]
 pub use decode::{decode_image, read_image};
 pub use detect::{detect_format, DetectedFormat};
 
@@ -552,6 +559,7 @@ fn check_out_size(out_h: usize, out_w: usize) -> Result<(), ImageError> {
     Ok(())
 }
 
+#[cfg(feature = "image")]
 /// Convenience: [`read_image`] + [`preprocess`] each path, concatenated into one NCHW batch of
 /// length `paths.len() * 3 * out_h * out_w`, in the order given. The first failing file stops
 /// the batch with [`ImageError::InFile`] naming its index and path. An empty `paths` is
