@@ -238,13 +238,11 @@ fn classify_prints_four_probabilities_per_image() {
     let out = bin().args(["classify", "--json", "--weights"]).arg(&w).arg(&img).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let probs = v["results"][0]["probabilities"].as_object().unwrap();
+    let probs = v["results"][0]["probabilities"].as_array().unwrap();
     assert_eq!(probs.len(), 4);
-    let sum: f64 = probs.values().map(|p| p.as_f64().unwrap()).sum();
+    let sum: f64 = probs.iter().map(|p| p.as_f64().unwrap()).sum();
     assert!((sum - 1.0).abs() < 1e-5, "{sum}");
-    for name in ["LG", "LG-IS", "IS", "IS-LG"] {
-        assert!(probs.contains_key(name));
-    }
+    assert_eq!(v["classes"], serde_json::json!(["LG", "LG-IS", "IS", "IS-LG"]));
     let text = bin().args(["classify", "--weights"]).arg(&w).arg(&img).output().unwrap();
     assert!(String::from_utf8_lossy(&text.stdout).contains("LG-IS="));
 }
@@ -406,4 +404,380 @@ fn quantize_errors_are_one_line_and_leave_no_file() {
     );
     expect_error(&["bench", "--weights", f, "--precision", "int8", "--runs", "1"], "precision mismatch");
     assert_eq!(std::fs::read_dir(&d).unwrap().count(), 0, "no file left behind");
+}
+
+// ---- issue #18: everyday use ----
+
+fn s(p: &Path) -> String {
+    p.to_str().unwrap().to_string()
+}
+
+fn run_ok(args: &[&str]) -> std::process::Output {
+    let out = bin().args(args).output().unwrap();
+    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn json_of(out: &std::process::Output) -> serde_json::Value {
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+/// A valid 40x30 PNG whose pixels depend on `seed`.
+fn png(seed: u32) -> Vec<u8> {
+    let pixels: Vec<u8> = (0..40 * 30 * 3).map(|i| ((i * 37 + seed * 101) % 251) as u8).collect();
+    image_png(&pixels, 40, 30)
+}
+
+/// The default job runs from a copy of the binary outside the build tree, with no fixture
+/// path inside it: the bundled fixture is compiled in (an installed binary works after the
+/// clone is moved away).
+#[test]
+fn installed_binary_needs_no_source_tree() {
+    let d = tmpdir("installed");
+    let copy = d.join("stairnet");
+    std::fs::copy(env!("CARGO_BIN_EXE_stairnet"), &copy).unwrap();
+    let bytes = std::fs::read(&copy).unwrap();
+    let needle = b"tests/fixtures";
+    assert!(
+        !bytes.windows(needle.len()).any(|w| w == needle),
+        "the binary refers to files under tests/fixtures"
+    );
+    let out = Command::new(&copy).current_dir(&d).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("on the bundled mnv2_timm_w100_224_f16 fixture"), "{stdout}");
+    assert!(stdout.contains("tolerance 1e-4"), "{stdout}");
+}
+
+/// `classify` over a folder (recursive, name order) with one truncated PNG and one text file:
+/// every good image is printed, the bad one is one line naming it, the text file is skipped
+/// with a count, and the exit status is 1 at the end. `--strict` stops at the bad one.
+#[test]
+fn classify_keeps_going_and_names_the_bad_file() {
+    let d = tmpdir("classify-batch");
+    let dir = d.join("images");
+    std::fs::create_dir_all(dir.join("sub")).unwrap();
+    std::fs::write(dir.join("a.png"), png(1)).unwrap();
+    let good = png(2);
+    std::fs::write(dir.join("b_truncated.png"), &good[..good.len() / 2]).unwrap();
+    std::fs::write(dir.join("notes.txt"), "not an image").unwrap();
+    std::fs::write(dir.join("sub").join("c.png"), png(3)).unwrap();
+    let w = fixtures().join("mnv1_timm_w025_96_f16/weights.safetensors");
+
+    let out = bin().args(["classify", "--weights", &s(&w), &s(&dir)]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 2, "{stdout}");
+    assert!(lines[0].starts_with(&format!("{}:", s(&dir.join("a.png")))), "{stdout}");
+    assert!(lines[1].starts_with(&format!("{}:", s(&dir.join("sub").join("c.png")))), "{stdout}");
+    let bad: Vec<&str> = stderr.lines().filter(|l| l.contains("b_truncated.png")).collect();
+    assert_eq!(bad.len(), 1, "{stderr}");
+    assert!(bad[0].starts_with("stairnet: error: ") && bad[0].contains("PNG"), "{stderr}");
+    assert!(stderr.contains("skipped 1 file "), "{stderr}");
+    assert!(stderr.trim_end().ends_with("1 of 3 images could not be classified"), "{stderr}");
+
+    // The same with the files named one by one.
+    let files = [dir.join("a.png"), dir.join("b_truncated.png"), dir.join("sub").join("c.png")];
+    let mut args = vec!["classify".to_string(), "--weights".into(), s(&w)];
+    args.extend(files.iter().map(|p| s(p)));
+    let out = bin().args(&args).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 2);
+
+    // --json: the bad file is an `error` entry, the others are results; exit 1.
+    args.insert(1, "--json".into());
+    let out = bin().args(&args).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let v = json_of(&out);
+    let results = v["results"].as_array().unwrap();
+    assert_eq!(results.len(), 3);
+    assert!(results[1]["error"].as_str().unwrap().contains("b_truncated.png"));
+    assert_eq!(results[2]["probabilities"].as_array().unwrap().len(), 4);
+
+    // --strict: one line, stops at the bad file (the first result was already printed).
+    args.remove(1);
+    args.insert(1, "--strict".into());
+    let out = bin().args(&args).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");
+    assert!(stderr.contains("b_truncated.png"), "{stderr}");
+    assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 1);
+}
+
+/// `classify --json`: `classes` in model order, and per image `probabilities` and `logits`
+/// in that order (probabilities are the softmax of the logits, the class is their argmax).
+#[test]
+fn classify_json_gives_classes_probabilities_and_logits_in_model_order() {
+    let d = tmpdir("classify-json");
+    let img = d.join("x.png");
+    std::fs::write(&img, png(7)).unwrap();
+    // A 7-class head with names from metadata: the order must be the file's.
+    let w = fixtures().join("mnv2_timm_w035_33x47_b3_c7_bf16/weights.safetensors");
+    let v = json_of(&run_ok(&["classify", "--json", "--weights", &s(&w), &s(&img)]));
+    let classes: Vec<String> = (0..7).map(|i| format!("class{i}")).collect();
+    assert_eq!(v["classes"], serde_json::json!(classes));
+    let r = &v["results"][0];
+    let probs: Vec<f64> =
+        r["probabilities"].as_array().unwrap().iter().map(|p| p.as_f64().unwrap()).collect();
+    let logits: Vec<f64> = r["logits"].as_array().unwrap().iter().map(|p| p.as_f64().unwrap()).collect();
+    assert_eq!((probs.len(), logits.len()), (7, 7));
+    let max = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let z: f64 = logits.iter().map(|l| (l - max).exp()).sum();
+    for (p, l) in probs.iter().zip(&logits) {
+        assert!((p - (l - max).exp() / z).abs() < 1e-5, "{probs:?} vs softmax({logits:?})");
+    }
+    let best = logits.iter().enumerate().fold(0, |b, (i, l)| if *l > logits[b] { i } else { b });
+    assert_eq!(r["index"], best);
+    assert_eq!(r["class"], classes[best]);
+}
+
+/// `quantize --calibration DIR` walks sub-folders, skips non-images with a count, and says
+/// "1 calibration input" for one.
+#[test]
+fn calibration_folder_is_walked_recursively_and_skips_non_images() {
+    let d = tmpdir("calibration-walk");
+    let cal = d.join("cal");
+    std::fs::create_dir_all(cal.join("deeper/still")).unwrap();
+    std::fs::write(cal.join("deeper/still/one.png"), png(4)).unwrap();
+    std::fs::write(cal.join("labels.csv"), "a,b\n").unwrap();
+    let w = fixtures().join("mnv1_timm_w025_96_f16/weights.safetensors");
+    let q = d.join("q.safetensors");
+    let out = run_ok(&[
+        "quantize",
+        "--mode",
+        "int8",
+        "--weights",
+        &s(&w),
+        "--calibration",
+        &s(&cal),
+        "--output",
+        &s(&q),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("skipped 1 file in"), "{stderr}");
+    assert!(stderr.contains(", 1 calibration input,"), "{stderr}");
+    assert!(!stderr.contains('\r') && !stderr.contains('\x1b'), "a progress line on a pipe: {stderr:?}");
+    std::fs::write(cal.join("deeper/two.png"), png(5)).unwrap();
+    std::fs::remove_file(&q).unwrap();
+    let out = run_ok(&[
+        "quantize",
+        "--mode",
+        "int8",
+        "--weights",
+        &s(&w),
+        "--calibration",
+        &s(&cal),
+        "--output",
+        &s(&q),
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains(", 2 calibration inputs,"));
+    // A bad image in the folder: one line naming it, no output.
+    std::fs::remove_file(cal.join("labels.csv")).unwrap();
+    std::fs::write(cal.join("deeper/bad.png"), &png(6)[..100]).unwrap();
+    std::fs::remove_file(&q).unwrap();
+    let e = expect_error(
+        &["quantize", "--mode", "int8", "--weights", &s(&w), "--calibration", &s(&cal), "--output", &s(&q)],
+        "bad calibration image",
+    );
+    assert!(e.contains("bad.png"), "{e}");
+    assert!(!q.exists());
+}
+
+/// `--help` (top level and every command taking `--arch`) lists every architecture.
+#[test]
+fn help_lists_every_architecture() {
+    for cmd in [&[][..], &["run"], &["classify"], &["info"], &["bench"], &["quantize"]] {
+        let mut args: Vec<&str> = cmd.to_vec();
+        args.push("--help");
+        let text = String::from_utf8_lossy(&run_ok(&args).stdout).to_string();
+        for arch in stairnet::models::ARCHITECTURES {
+            assert!(text.contains(arch), "`stairnet {}` does not list {arch}: {text}", args.join(" "));
+        }
+    }
+}
+
+/// Every command with `--threads` has the same default, and one above the cores warns.
+#[test]
+fn one_thread_default_and_a_warning_above_the_cores() {
+    let mut defaults = Vec::new();
+    for cmd in ["run", "classify", "bench", "quantize", "demo"] {
+        let text = String::from_utf8_lossy(&run_ok(&[cmd, "--help"]).stdout).to_string();
+        let line = text.lines().find(|l| l.trim_start().starts_with("--threads")).unwrap_or_default();
+        let i = text.find(line).unwrap();
+        // The default is printed at the end of the (possibly wrapped) help entry.
+        let entry: String = text[i..].lines().take(3).collect::<Vec<_>>().join(" ");
+        let default = entry.split("[default: ").nth(1).and_then(|r| r.split(']').next()).map(str::to_string);
+        defaults.push((cmd, default));
+    }
+    assert!(defaults.iter().all(|(_, d)| d.is_some() && d == &defaults[0].1), "{defaults:?}");
+    let cores = std::thread::available_parallelism().unwrap().get();
+    let more = (cores + 1).to_string();
+    let out =
+        run_ok(&["bench", "--arch", "mobilenetv1_025", "--runs", "1", "--warmup", "0", "--threads", &more]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains(&format!("warning: --threads {more} is more than the")), "{stderr}");
+    let out =
+        run_ok(&["bench", "--arch", "mobilenetv1_025", "--runs", "1", "--warmup", "0", "--threads", "1"]);
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("warning"));
+    expect_error(&["bench", "--arch", "mobilenetv1_025", "--threads", "1000000"], "a million threads");
+}
+
+/// A PNG given where a safetensors file goes: "not a safetensors file", naming the file.
+#[test]
+fn an_image_as_weights_is_not_a_safetensors_file() {
+    let d = tmpdir("png-weights");
+    let p = d.join("photo.png");
+    std::fs::write(&p, png(1)).unwrap();
+    let io = fixtures().join("mnv2_timm_w100_224_f16/io.safetensors");
+    let w = fixtures().join("mnv1_timm_w025_96_f16/weights.safetensors");
+    let out = d.join("out.safetensors");
+    for args in [
+        vec!["info", "--weights", &s(&p)],
+        vec!["bench", "--weights", &s(&p)],
+        vec!["run", "--weights", &s(&p), "--input", &s(&io), "--output", &s(&out)],
+        vec!["run", "--weights", &s(&w), "--input", &s(&p), "--output", &s(&out)],
+        vec!["classify", "--weights", &s(&p), &s(&p)],
+        vec!["quantize", "--mode", "f16", "--weights", &s(&p), "--output", &s(&out)],
+        vec![
+            "quantize",
+            "--mode",
+            "int8",
+            "--weights",
+            &s(&w),
+            "--calibration",
+            &s(&p),
+            "--output",
+            &s(&out),
+        ],
+    ] {
+        let e = expect_error(&args, &args.join(" "));
+        assert!(e.contains("not a safetensors file (a PNG image)") && e.contains(&s(&p)), "{args:?}: {e}");
+        assert!(!e.contains("header"), "{args:?}: {e}");
+        assert!(!out.exists());
+    }
+}
+
+/// `bench --precision` mismatches say what to do, and never suggest a mode that does not exist.
+#[test]
+fn bench_precision_mismatch_says_what_to_do() {
+    let q = fixtures().join("q_mnv1_w025_96_int8/weights.safetensors");
+    let f = fixtures().join("mnv1_timm_w025_96_f16/weights.safetensors");
+    let e = expect_error(&["bench", "--weights", &s(&q), "--precision", "f32"], "f32 on int8");
+    assert!(!e.contains("--mode f32"), "{e}");
+    assert!(e.contains("the weights are int8"), "{e}");
+    let e = expect_error(&["bench", "--weights", &s(&f), "--precision", "int8"], "int8 on float");
+    assert!(e.contains("stairnet quantize --mode int8"), "{e}");
+    let e = expect_error(&["bench", "--weights", &s(&f), "--precision", "fp32"], "unknown precision");
+    assert!(e.contains("unknown --precision `fp32`"), "{e}");
+    // An F16 state_dict is what --precision f16 names.
+    run_ok(&["bench", "--weights", &s(&f), "--precision", "f16", "--runs", "1", "--warmup", "0"]);
+}
+
+/// A width name that contradicts the weights is an error naming the width found.
+#[test]
+fn arch_width_name_must_match_the_weights() {
+    let w = fixtures().join("mnv2_timm_w100_224_f16/weights.safetensors");
+    let e = expect_error(&["info", "--arch", "mobilenetv2_050", "--weights", &s(&w)], "wrong width");
+    assert!(e.contains("width 1.0") && e.contains("mobilenetv2_100") && e.contains(&s(&w)), "{e}");
+    let e = expect_error(&["bench", "--arch", "mobilenetv2_140", "--weights", &s(&w)], "wrong width");
+    assert!(e.contains("width 1.0"), "{e}");
+}
+
+/// `info` and `bench` print the same packed-weight figure, for int8 and float files, on
+/// every run; `info` names the storage format of float files.
+#[test]
+fn weight_figures_agree_and_info_names_the_storage_format() {
+    let packed = |args: &[&str]| json_of(&run_ok(args))["weight_bytes_packed"].as_u64().unwrap();
+    for case in ["q_mnv1_w025_96_int8", "mnv2_timm_w100_224_f16"] {
+        let w = s(&fixtures().join(case).join("weights.safetensors"));
+        let info: Vec<u64> = (0..3).map(|_| packed(&["info", "--json", "--weights", &w])).collect();
+        let bench = packed(&["bench", "--json", "--runs", "1", "--warmup", "0", "--weights", &w]);
+        assert!(info.iter().all(|&b| b == bench), "{case}: info {info:?} vs bench {bench}");
+    }
+    let format = |case: &str| {
+        let w = s(&fixtures().join(case).join("weights.safetensors"));
+        json_of(&run_ok(&["info", "--json", "--weights", &w]))["format"].as_str().unwrap().to_string()
+    };
+    assert_eq!(format("mnv2_timm_w100_224_f16"), "f16");
+    assert_eq!(format("mnv2_timm_w035_64x48_b2_f32"), "f32");
+    assert_eq!(format("mnv2_timm_w035_33x47_b3_c7_bf16"), "bf16");
+    assert_eq!(format("q_mnv1_w025_96_int16x8"), "int16x8");
+}
+
+/// `bench --profile --json` carries the per-layer and per-kind tables.
+#[test]
+fn bench_profile_json_carries_the_layer_table() {
+    let w = s(&fixtures().join("mnv1_timm_w025_96_f16/weights.safetensors"));
+    let out = run_ok(&["bench", "--profile", "--json", "--runs", "2", "--warmup", "0", "--weights", &w]);
+    assert!(out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v = json_of(&out);
+    let p = &v["profile"];
+    let layers = p["layers"].as_array().unwrap();
+    assert!(layers.len() >= 10, "{p}");
+    assert!(layers
+        .iter()
+        .all(|l| l["name"].is_string() && l["kind"].is_string() && l["median_ms"].is_number()));
+    let sum: f64 = layers.iter().map(|l| l["median_ms"].as_f64().unwrap()).sum();
+    let kinds: f64 = p["kinds"].as_array().unwrap().iter().map(|k| k["ms"].as_f64().unwrap()).sum();
+    let total = p["sum_of_layer_medians_ms"].as_f64().unwrap();
+    assert!((sum - total).abs() <= 1e-9 * total.max(1.0) && (kinds - total).abs() <= 1e-9 * total.max(1.0));
+    assert_eq!(p["macs"], v["macs"]);
+}
+
+/// The README's table of `quantize` modes per architecture is what `quantize` does.
+#[test]
+fn readme_quantize_table_matches_quantize() {
+    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
+    let start = readme.find("| architecture | quantize modes |").expect("README has the quantize table");
+    let rows: Vec<(String, Vec<String>)> = readme[start..]
+        .lines()
+        .skip(2)
+        .take_while(|l| l.starts_with('|'))
+        .map(|l| {
+            let cells: Vec<&str> = l.trim_matches('|').split('|').map(str::trim).collect();
+            (cells[0].to_string(), cells[1].split(", ").map(str::to_string).collect())
+        })
+        .collect();
+    let d = tmpdir("readme-quantize");
+    // One fixture per row, with a calibration tensor of its input size.
+    let cases = [
+        ("mobilenetv2", "mnv2_timm_w035_64x48_b2_f32", "mnv2_timm_w035_64x48_b2_f32/io.safetensors"),
+        ("mobilenetv1_025", "mnv1_timm_w025_96_f16", "q_mnv1_w025_96_int8/calibration.safetensors"),
+        ("mobilevit", "mvit_xs_64_f16", "mvit_xs_64_f16/io.safetensors"),
+    ];
+    assert_eq!(rows.len(), cases.len(), "{rows:?}");
+    for ((row, modes), (family, case, cal)) in rows.iter().zip(cases) {
+        assert!(row.contains(family), "row {row} vs {family}");
+        let w = s(&fixtures().join(case).join("weights.safetensors"));
+        for mode in ["f16", "dynamic-int8", "int16x8", "int8"] {
+            let q = d.join(format!("{case}_{mode}.safetensors"));
+            let cal = s(&fixtures().join(cal));
+            let out = bin()
+                .args([
+                    "quantize",
+                    "--mode",
+                    mode,
+                    "--weights",
+                    &w,
+                    "--calibration",
+                    &cal,
+                    "--output",
+                    &s(&q),
+                ])
+                .output()
+                .unwrap();
+            let claimed = modes.iter().any(|m| m == mode);
+            assert_eq!(
+                out.status.success(),
+                claimed,
+                "{row} {mode}: README says {claimed}; {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+    }
 }

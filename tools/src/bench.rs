@@ -1,8 +1,10 @@
 //! `stairnet bench`: startup and batch-1 latency.
 
-use crate::cli::{parse_isa, CliError};
+use crate::cli::{arch_help, build_model, check_threads, format_label, parse_isa, CliError, DEFAULT_THREADS};
+use crate::files::read_weights;
+use crate::progress::Progress;
 use serde_json::json;
-use stairnet_engine::weight_file::WeightFile;
+use stairnet_engine::quant::QFormat;
 use stairnet_engine::{SessionOptions, Tensor};
 use stairnet_models as models;
 use std::path::PathBuf;
@@ -12,8 +14,7 @@ use std::time::Instant;
 /// Arguments of `stairnet bench`.
 #[derive(clap::Args)]
 pub struct BenchArgs {
-    /// Architecture (default: the weights' `arch` metadata, else mobilenetv2_100).
-    #[arg(long)]
+    #[arg(long, help = format!("{} (random weights: mobilenetv2_100)", arch_help()))]
     arch: Option<String>,
     /// Weight file; default: seeded random weights.
     #[arg(long)]
@@ -22,7 +23,7 @@ pub struct BenchArgs {
     #[arg(long)]
     input_size: Option<usize>,
     /// Worker threads (0 = all cores).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = DEFAULT_THREADS)]
     threads: usize,
     /// Expected precision: f32, f16, dynamic-int8, int16x8 or int8 (the weight file decides;
     /// a mismatch is an error).
@@ -40,7 +41,8 @@ pub struct BenchArgs {
     /// One JSON object on stdout.
     #[arg(long)]
     json: bool,
-    /// Also print time per layer (median over the timed runs) and per op kind.
+    /// Also print time per layer (median over the timed runs) and per op kind (on stderr;
+    /// with --json, in the JSON object as `profile`).
     #[arg(long)]
     profile: bool,
     /// Run every layer on its own (no fused expand-depthwise-project blocks).
@@ -57,25 +59,36 @@ fn peak_rss() -> Option<u64> {
 }
 
 pub fn run(a: &BenchArgs) -> Result<(), CliError> {
-    if a.runs == 0 {
-        return Err(CliError("--runs must be at least 1".into()));
+    if a.runs == 0 || a.runs > MAX_RUNS {
+        return Err(CliError(format!("--runs {}: must be in 1..={MAX_RUNS}", a.runs)));
     }
+    if a.warmup > MAX_RUNS {
+        return Err(CliError(format!("--warmup {}: at most {MAX_RUNS}", a.warmup)));
+    }
+    check_threads(a.threads)?;
     let opts = parse_isa(a.isa.as_deref())?;
+    if let Some(p) = &a.precision {
+        if !PRECISIONS.contains(&p.as_str()) {
+            return Err(CliError(format!("unknown --precision `{p}` ({})", PRECISIONS.join(", "))));
+        }
+    }
     let t0 = Instant::now();
     let file = match &a.weights {
-        Some(p) => WeightFile::read(p)?,
+        Some(p) => read_weights(p, "weights")?,
         None => crate::random::random_weights(a.arch.as_deref().unwrap_or("mobilenetv2_100"), 42)?,
     };
     let t_read = t0.elapsed();
     let t1 = Instant::now();
-    let model = Arc::new(models::build(a.arch.as_deref(), &file, &opts)?);
+    let model = Arc::new(match &a.weights {
+        Some(p) => build_model(a.arch.as_deref(), p, &file, &opts)?,
+        None => models::build(a.arch.as_deref(), &file, &opts)?,
+    });
+    let precision = format_label(&model, &file);
+    let source = file.metadata().get("stairnet.source").cloned();
     drop(file);
-    let precision = model.format().map_or("f32", |f| f.name());
     if let Some(p) = &a.precision {
         if p != precision {
-            return Err(CliError(format!(
-                "--precision {p}, but the weights are {precision} (make them with `stairnet quantize --mode {p}`)"
-            )));
+            return Err(precision_mismatch(p, precision, source.as_deref()));
         }
     }
     let (h, w) = a.input_size.map_or(model.info().default_input, |s| (s, s));
@@ -89,19 +102,25 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     let n = 3 * h * w;
     let x = Tensor::new(vec![1, 3, h, w], (0..n).map(|i| ((i * 7919) % 255) as f32 / 127.5 - 1.0).collect())?;
     let mut out = vec![0.0f32; model.num_classes()];
+    let mut progress = Progress::new("bench: warm-up", Some((a.warmup + a.runs) as u64));
     for _ in 0..a.warmup {
         session.run_into(x.shape(), x.data(), &mut out)?;
+        progress.tick();
     }
+    progress.set_label("bench: timed runs");
     let mut times = Vec::with_capacity(a.runs);
     for _ in 0..a.runs {
         let t = Instant::now();
         session.run_into(x.shape(), x.data(), &mut out)?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
+        progress.tick();
     }
+    drop(progress);
     times.sort_by(|p, q| p.total_cmp(q));
     let median = times[times.len() / 2];
     let min = times[0];
     let p90 = times[(times.len() * 9 / 10).min(times.len() - 1)];
+    let mut profile_json = None;
     if a.profile {
         // Each format against the peak of the instructions its kernels use: FMA for float
         // formats, the AVX2 int16-pair multiply-add for the integer ones (on AVX2 machines).
@@ -110,7 +129,12 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
             "int8" | "int16x8" => stairnet_ops::peak::i8_madd_gmacs(model.isa()).map(|p| (p, "vpmaddwd")),
             _ => None,
         };
-        print_profile(&mut session, &x, a.runs.min(50), peak)?;
+        let table = profile(&mut session, &x, a.runs.min(50), peak)?;
+        if a.json {
+            profile_json = Some(table.to_json());
+        } else {
+            table.print();
+        }
     }
     let rss = peak_rss();
     let gmacs = macs as f64 / (median * 1e-3) / 1e9;
@@ -122,7 +146,7 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
             "runs": a.runs, "warmup": a.warmup, "inferences_per_s": 1e3 / median, "macs": macs, "gmacs_per_s": gmacs,
             "startup_ms": (t_read + t_build).as_secs_f64() * 1e3, "read_ms": t_read.as_secs_f64() * 1e3,
             "build_ms": t_build.as_secs_f64() * 1e3, "arena_bytes": arena_bytes,
-            "weight_bytes_packed": model.packed_weight_bytes(), "peak_rss_bytes": rss})
+            "weight_bytes_packed": model.packed_weight_bytes(), "peak_rss_bytes": rss, "profile": profile_json})
         );
     } else {
         crate::outln!(
@@ -155,79 +179,150 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// Per-layer medians and, per op kind, time, share, MACs, GMAC/s and the share of `peak`:
-/// the measured one-thread peak of the format's multiply-accumulate instruction and its name
-/// (`threads` cores' worth).
-fn print_profile(
+/// Most timed (and warm-up) runs: the times are kept in memory.
+const MAX_RUNS: usize = 1_000_000;
+
+/// What `--precision` takes.
+const PRECISIONS: &[&str] = &["f32", "f16", "bf16", "dynamic-int8", "int16x8", "int8"];
+
+/// The error for `--precision p` on weights stored as `found`, saying what to do.
+fn precision_mismatch(p: &str, found: &str, source: Option<&str>) -> CliError {
+    let quantized = |f: &str| QFormat::from_name(f).is_some_and(|q| q != QFormat::F16);
+    if quantized(p) && !quantized(found) {
+        return CliError(format!(
+            "--precision {p}, but the weights are {found}: make {p} weights with `stairnet quantize --mode {p} --weights W --output Q` and bench those"
+        ));
+    }
+    let from = source.map_or(String::new(), |s| format!(" (made from {s})"));
+    CliError(format!(
+        "--precision {p}, but the weights are {found}{from}: pass weights stored as {p}, or drop --precision"
+    ))
+}
+
+/// A layer's median time.
+struct LayerTime {
+    name: String,
+    kind: &'static str,
+    median_ms: f64,
+}
+
+/// Per op kind: time, MACs.
+struct KindTime {
+    kind: &'static str,
+    ms: f64,
+    macs: u64,
+}
+
+/// The `--profile` figures.
+struct ProfileTable {
+    layers: Vec<LayerTime>,
+    kinds: Vec<KindTime>,
+    total_ms: f64,
+    /// Peak of all threads in GMAC/s, the thread count and the instruction measured.
+    peak: Option<(f64, usize, String)>,
+}
+
+/// Per-layer medians over `runs` profiled runs, summed per op kind; `peak` is the measured
+/// one-thread peak of the format's multiply-accumulate instruction and its name.
+fn profile(
     session: &mut stairnet_engine::Session,
     x: &Tensor,
     runs: usize,
     peak: Option<(f64, &str)>,
-) -> Result<(), CliError> {
+) -> Result<ProfileTable, CliError> {
     let mut all: Vec<Vec<stairnet_engine::ProfileRow>> = Vec::new();
     for _ in 0..runs.max(1) {
         all.push(session.profile(x)?);
     }
-    let steps = all[0].len();
-    let mut by_kind: std::collections::BTreeMap<&str, (f64, u64)> = Default::default();
-    let mut total = 0.0;
-    eprintln!("{:<28} {:<16} {:>10}", "layer", "kind", "median ms");
-    for i in 0..steps {
+    let mut by_kind: std::collections::BTreeMap<&'static str, (f64, u64)> = Default::default();
+    let mut layers = Vec::new();
+    let mut total_ms = 0.0;
+    for i in 0..all[0].len() {
         let mut t: Vec<f64> = all.iter().map(|r| r[i].secs).collect();
         t.sort_by(|p, q| p.total_cmp(q));
         let med = t[t.len() / 2] * 1e3;
-        total += med;
+        total_ms += med;
         let e = by_kind.entry(all[0][i].kind).or_default();
         e.0 += med;
         e.1 += all[0][i].macs;
-        eprintln!("{:<28} {:<16} {:>10.4}", all[0][i].name, all[0][i].kind, med);
+        layers.push(LayerTime { name: all[0][i].name.clone(), kind: all[0][i].kind, median_ms: med });
     }
-    let peak_all = peak.map(|(p, _)| p * session.threads() as f64);
-    match (peak_all, peak) {
-        (Some(p), Some((_, instr))) => eprintln!(
-            "{:<20} {:>10} {:>7} {:>9} {:>8} {:>7}   (peak {p:.1} GMAC/s = {} thread(s) x measured {instr} peak)",
-            "kind",
-            "ms",
-            "%",
-            "MMAC",
-            "GMAC/s",
-            "% peak",
-            session.threads()
-        ),
-        _ => eprintln!("{:<20} {:>10} {:>7} {:>9} {:>8}", "kind", "ms", "%", "MMAC", "GMAC/s"),
+    let kinds = by_kind.into_iter().map(|(kind, (ms, macs))| KindTime { kind, ms, macs }).collect();
+    let threads = session.threads();
+    let peak = peak.map(|(p, instr)| (p * threads as f64, threads, instr.to_string()));
+    Ok(ProfileTable { layers, kinds, total_ms, peak })
+}
+
+/// GMAC/s of `macs` in `ms`.
+fn gmacs(macs: u64, ms: f64) -> f64 {
+    macs as f64 / (ms * 1e-3) / 1e9
+}
+
+impl ProfileTable {
+    fn to_json(&self) -> serde_json::Value {
+        let peak_all = self.peak.as_ref().map(|p| p.0);
+        let share = |macs: u64, ms: f64| peak_all.filter(|_| macs > 0).map(|p| 100.0 * gmacs(macs, ms) / p);
+        let macs_total: u64 = self.kinds.iter().map(|k| k.macs).sum();
+        json!({
+            "layers": self.layers.iter().map(|l| json!({"name": l.name, "kind": l.kind, "median_ms": l.median_ms})).collect::<Vec<_>>(),
+            "kinds": self.kinds.iter().map(|k| json!({"kind": k.kind, "ms": k.ms, "share_percent": 100.0 * k.ms / self.total_ms,
+                "macs": k.macs, "gmacs_per_s": (k.macs > 0).then(|| gmacs(k.macs, k.ms)), "peak_percent": share(k.macs, k.ms)})).collect::<Vec<_>>(),
+            "sum_of_layer_medians_ms": self.total_ms,
+            "macs": macs_total,
+            "peak_gmacs_per_s": peak_all,
+            "peak_instruction": self.peak.as_ref().map(|p| p.2.clone()),
+        })
     }
-    let mut macs_total = 0u64;
-    for (k, (v, macs)) in by_kind {
-        macs_total += macs;
-        let rate = macs as f64 / (v * 1e-3) / 1e9;
-        let share = 100.0 * v / total;
+
+    /// The tables on stderr (stdout keeps the summary).
+    fn print(&self) {
+        eprintln!("{:<28} {:<16} {:>10}", "layer", "kind", "median ms");
+        for l in &self.layers {
+            eprintln!("{:<28} {:<16} {:>10.4}", l.name, l.kind, l.median_ms);
+        }
+        let peak_all = self.peak.as_ref().map(|p| p.0);
+        match &self.peak {
+            Some((p, threads, instr)) => eprintln!(
+                "{:<20} {:>10} {:>7} {:>9} {:>8} {:>7}   (peak {p:.1} GMAC/s = {threads} thread(s) x measured {instr} peak)",
+                "kind", "ms", "%", "MMAC", "GMAC/s", "% peak"
+            ),
+            None => eprintln!("{:<20} {:>10} {:>7} {:>9} {:>8}", "kind", "ms", "%", "MMAC", "GMAC/s"),
+        }
+        let mut macs_total = 0u64;
+        for k in &self.kinds {
+            macs_total += k.macs;
+            let (v, macs) = (k.ms, k.macs);
+            let rate = gmacs(macs, v);
+            let share = 100.0 * v / self.total_ms;
+            let kind = k.kind;
+            match peak_all {
+                Some(p) if macs > 0 => eprintln!(
+                    "{kind:<20} {v:>10.3} {share:>6.1}% {:>9.2} {rate:>8.1} {:>6.1}%",
+                    macs as f64 / 1e6,
+                    100.0 * rate / p
+                ),
+                _ if macs > 0 => {
+                    eprintln!("{kind:<20} {v:>10.3} {share:>6.1}% {:>9.2} {rate:>8.1}", macs as f64 / 1e6)
+                }
+                _ => eprintln!("{kind:<20} {v:>10.3} {share:>6.1}%"),
+            }
+        }
+        let total = self.total_ms;
+        let rate = gmacs(macs_total, total);
         match peak_all {
-            Some(p) if macs > 0 => eprintln!(
-                "{k:<20} {v:>10.3} {share:>6.1}% {:>9.2} {rate:>8.1} {:>6.1}%",
-                macs as f64 / 1e6,
+            Some(p) => eprintln!(
+                "{:<20} {total:>10.3} {:>7} {:>9.2} {rate:>8.1} {:>6.1}%",
+                "sum of layer medians",
+                "",
+                macs_total as f64 / 1e6,
                 100.0 * rate / p
             ),
-            _ if macs > 0 => {
-                eprintln!("{k:<20} {v:>10.3} {share:>6.1}% {:>9.2} {rate:>8.1}", macs as f64 / 1e6)
-            }
-            _ => eprintln!("{k:<20} {v:>10.3} {share:>6.1}%"),
+            None => eprintln!(
+                "{:<20} {total:>10.3} {:>7} {:>9.2} {rate:>8.1}",
+                "sum of layer medians",
+                "",
+                macs_total as f64 / 1e6
+            ),
         }
     }
-    let rate = macs_total as f64 / (total * 1e-3) / 1e9;
-    match peak_all {
-        Some(p) => eprintln!(
-            "{:<20} {total:>10.3} {:>7} {:>9.2} {rate:>8.1} {:>6.1}%",
-            "sum of layer medians",
-            "",
-            macs_total as f64 / 1e6,
-            100.0 * rate / p
-        ),
-        None => eprintln!(
-            "{:<20} {total:>10.3} {:>7} {:>9.2} {rate:>8.1}",
-            "sum of layer medians",
-            "",
-            macs_total as f64 / 1e6
-        ),
-    }
-    Ok(())
 }

@@ -1,5 +1,7 @@
 //! Argument parsing and the subcommands.
 
+use crate::files::{in_file, plural, read_image, read_weights, walk_images};
+use crate::progress::Progress;
 use crate::{bench, demo, quantize, report};
 use clap::{Parser, Subcommand};
 use serde_json::json;
@@ -41,22 +43,57 @@ impl From<image_input::ImageError> for CliError {
 }
 
 #[derive(Parser)]
-#[command(name = "stairnet", version, about = "StairNet inference engine: run, classify, inspect, benchmark")]
+#[command(
+    name = "stairnet",
+    version,
+    about = "StairNet inference engine: run, classify, inspect, benchmark",
+    after_help = architectures_help()
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
 }
 
+/// Every architecture `--arch` takes, for `--help`.
+pub fn architectures_help() -> String {
+    format!("Architectures: {}.", models::ARCHITECTURES.join(", "))
+}
+
+/// The `--arch` help: every architecture, and where the default comes from.
+pub fn arch_help() -> String {
+    format!("Architecture: {}; default: the weights' `arch` metadata", models::ARCHITECTURES.join(", "))
+}
+
+/// Default of every command's `--threads`: all cores.
+pub const DEFAULT_THREADS: usize = 0;
+
+/// Largest `--threads` accepted (above it, a typo rather than a machine).
+pub const MAX_THREADS: usize = 1024;
+
+/// Refuses an absurd `--threads` and warns (one line on stderr) when it is above the cores.
+pub fn check_threads(threads: usize) -> Result<(), CliError> {
+    if threads > MAX_THREADS {
+        return Err(CliError(format!("--threads {threads}: at most {MAX_THREADS} (0 = all cores)")));
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if threads > cores {
+        eprintln!(
+            "stairnet: warning: --threads {threads} is more than the {} here; outputs are the same, runs are slower",
+            plural(cores, "core", "cores")
+        );
+    }
+    Ok(())
+}
+
 #[derive(clap::Args, Clone)]
 pub struct ModelArgs {
-    /// Architecture (mobilenetv2_100, mobilenet_v2); default: the weights' `arch` metadata.
-    #[arg(long)]
+    #[arg(long, help = arch_help())]
     pub arch: Option<String>,
     /// Weight file (safetensors, as `save_file(model.state_dict())` writes it).
     #[arg(long)]
     pub weights: PathBuf,
     /// Worker threads (0 = all cores).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = DEFAULT_THREADS)]
     pub threads: usize,
     /// Instruction set cap for the kernels (scalar, wide, avx2, avx512); default: best available.
     #[arg(long)]
@@ -90,17 +127,22 @@ enum Command {
         /// Square input size; default: the model's.
         #[arg(long)]
         input_size: Option<usize>,
-        /// Machine-readable output (one JSON object).
+        /// Machine-readable output: one JSON object with the classes in model order and, per
+        /// image, probabilities and logits in that order.
         #[arg(long)]
         json: bool,
-        /// Images (PNG, JPEG, BMP, PNM; detected by content).
+        /// Stop at the first image that cannot be classified (default: report it, go on,
+        /// exit non-zero at the end).
+        #[arg(long)]
+        strict: bool,
+        /// Images (PNG, JPEG, BMP, PNM; detected by content) or folders of them (walked
+        /// recursively, in name order; other files skipped).
         #[arg(required = true)]
         images: Vec<PathBuf>,
     },
     /// Describe a model: architecture, parameters, MACs, weight bytes, per-layer table.
     Info {
-        /// Architecture; default: the weights' `arch` metadata.
-        #[arg(long)]
+        #[arg(long, help = arch_help())]
         arch: Option<String>,
         /// Weight file.
         #[arg(long)]
@@ -122,21 +164,22 @@ enum Command {
     /// Run the bundled MobileNetV2 fixture and compare with the PyTorch reference.
     Demo {
         /// Worker threads (0 = all cores).
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = DEFAULT_THREADS)]
         threads: usize,
     },
 }
 
+/// Parses the command line and runs the command.
 pub fn main() -> Result<(), CliError> {
     let cli = Cli::parse();
     match cli.command {
-        None => demo::run(0),
+        None => demo::run(DEFAULT_THREADS),
         Some(Command::Demo { threads }) => demo::run(threads),
         Some(Command::Run { model, input, output, allow_non_finite }) => {
             run(&model, &input, &output, allow_non_finite)
         }
-        Some(Command::Classify { model, preprocess, input_size, json, images }) => {
-            classify(&model, preprocess.as_deref(), input_size, json, &images)
+        Some(Command::Classify { model, preprocess, input_size, json, strict, images }) => {
+            classify(&model, preprocess.as_deref(), input_size, json, strict, &images)
         }
         Some(Command::Info { arch, weights, input_size, json }) => {
             info(arch.as_deref(), &weights, input_size, json)
@@ -147,6 +190,7 @@ pub fn main() -> Result<(), CliError> {
     }
 }
 
+/// Build options with `--isa` applied.
 pub fn parse_isa(isa: Option<&str>) -> Result<BuildOptions, CliError> {
     let mut opts = BuildOptions::default();
     if let Some(s) = isa {
@@ -156,10 +200,42 @@ pub fn parse_isa(isa: Option<&str>) -> Result<BuildOptions, CliError> {
     Ok(opts)
 }
 
+/// Builds `arch` from `weights`; errors name the weight file.
+pub fn build_model(
+    arch: Option<&str>,
+    weights: &Path,
+    file: &WeightFile,
+    opts: &BuildOptions,
+) -> Result<Model, CliError> {
+    models::build(arch, file, opts).map_err(|e| in_file(weights, e))
+}
+
+/// Reads `--weights` and builds the model.
 pub fn load_model(args: &ModelArgs) -> Result<Arc<Model>, CliError> {
+    check_threads(args.threads)?;
     let opts = parse_isa(args.isa.as_deref())?;
-    let file = WeightFile::read(&args.weights)?;
-    Ok(Arc::new(models::build(args.arch.as_deref(), &file, &opts)?))
+    let file = read_weights(&args.weights, "weights")?;
+    Ok(Arc::new(build_model(args.arch.as_deref(), &args.weights, &file, &opts)?))
+}
+
+/// How the weights are stored: the quantized format's name, else the dtype most float bytes
+/// of the state_dict are stored in (`f32`, `f16`, `bf16`, `f64`).
+pub fn format_label(model: &Model, file: &WeightFile) -> &'static str {
+    if let Some(f) = model.format() {
+        return f.name();
+    }
+    let mut bytes: BTreeMap<&'static str, usize> = BTreeMap::new();
+    for t in file.names().filter_map(|n| file.get(n)) {
+        let name = match t.dtype {
+            DType::F64 => "f64",
+            DType::F32 => "f32",
+            DType::F16 => "f16",
+            DType::BF16 => "bf16",
+            _ => continue,
+        };
+        *bytes.entry(name).or_default() += t.data.len();
+    }
+    bytes.into_iter().max_by_key(|&(_, b)| b).map_or("f32", |(n, _)| n)
 }
 
 /// Checks that `output` can be written (its directory exists, it is not the input) before
@@ -187,7 +263,7 @@ pub fn check_output_path(output: &Path, inputs: &[&Path]) -> Result<(), CliError
 
 /// Reads tensor `input` (F32, rank 4) from a safetensors file.
 pub fn read_input(path: &Path) -> Result<Tensor, CliError> {
-    let file = WeightFile::read(path)?;
+    let file = read_weights(path, "input")?;
     let t =
         file.get("input").ok_or_else(|| CliError(format!("{}: no tensor named `input`", path.display())))?;
     if t.dtype != DType::F32 {
@@ -197,7 +273,8 @@ pub fn read_input(path: &Path) -> Result<Tensor, CliError> {
             t.dtype.name()
         )));
     }
-    Ok(Tensor::new(t.shape.clone(), t.to_f32()?)?)
+    let data = t.to_f32().map_err(|e| in_file(path, e))?;
+    Tensor::new(t.shape.clone(), data).map_err(|e| in_file(path, e))
 }
 
 fn run(args: &ModelArgs, input: &Path, output: &Path, allow_non_finite: bool) -> Result<(), CliError> {
@@ -207,12 +284,67 @@ fn run(args: &ModelArgs, input: &Path, output: &Path, allow_non_finite: bool) ->
     let non_finite = if allow_non_finite { NonFinitePolicy::Propagate } else { NonFinitePolicy::Error };
     let mut session =
         model.session(SessionOptions { threads: args.threads, non_finite, ..Default::default() })?;
-    let y = session.run(&x)?;
+    let y = session.run(&x).map_err(|e| in_file(input, e))?;
     let mut meta = BTreeMap::new();
     meta.insert("arch".to_string(), model.info().arch.clone());
     meta.insert("classes".to_string(), model.info().classes.join(","));
-    weight_file::write_f32_atomic(output, &[("output", y.shape(), y.data())], &meta)?;
+    weight_file::write_f32_atomic(output, &[("output", y.shape(), y.data())], &meta)
+        .map_err(|e| in_file(output, e))?;
     Ok(())
+}
+
+/// The images of the `classify` arguments: files as given, folders walked recursively in
+/// name order (non-images in folders skipped, with a count on stderr).
+fn classify_inputs(args: &[PathBuf]) -> Result<Vec<PathBuf>, CliError> {
+    let mut files = Vec::new();
+    for a in args {
+        if a.is_dir() {
+            let (images, skipped) = walk_images(a)?;
+            if skipped > 0 {
+                eprintln!(
+                    "stairnet: skipped {} in {} (not PNG, JPEG, BMP or PNM by content)",
+                    plural(skipped, "file", "files"),
+                    a.display()
+                );
+            }
+            if images.is_empty() {
+                return Err(CliError(format!("{}: no images in this folder", a.display())));
+            }
+            files.extend(images);
+        } else {
+            files.push(a.clone());
+        }
+    }
+    Ok(files)
+}
+
+/// One classified image: probabilities and logits in model class order.
+struct Classified {
+    format: &'static str,
+    best: usize,
+    probs: Vec<f32>,
+    logits: Vec<f32>,
+}
+
+fn classify_one(
+    session: &mut stairnet_engine::Session,
+    path: &Path,
+    limits: &ImageLimits,
+    (h, w): (usize, usize),
+    norm: Normalization,
+) -> Result<Classified, CliError> {
+    let img = read_image(path, limits)?;
+    let chw = image_input::preprocess(&img, h, w, norm).map_err(|e| in_file(path, e))?;
+    let x = Tensor::new(vec![1, 3, h, w], chw).map_err(|e| in_file(path, e))?;
+    let logits = session.run(&x).map_err(|e| in_file(path, e))?.into_data();
+    let mut probs = logits.clone();
+    stairnet_ops::f32::softmax::softmax_inplace(&mut probs);
+    let (best, _) =
+        probs
+            .iter()
+            .enumerate()
+            .fold((0, f32::NEG_INFINITY), |acc, (i, &p)| if p > acc.1 { (i, p) } else { acc });
+    Ok(Classified { format: img.format.name(), best, probs, logits })
 }
 
 fn classify(
@@ -220,6 +352,7 @@ fn classify(
     preprocess: Option<&str>,
     input_size: Option<usize>,
     json: bool,
+    strict: bool,
     images: &[PathBuf],
 ) -> Result<(), CliError> {
     let model = load_model(args)?;
@@ -229,60 +362,78 @@ fn classify(
             .ok_or_else(|| CliError(format!("unknown --preprocess `{s}` (imagenet, keras, zero_one)")))?,
     };
     let (h, w) = input_size.map_or(model.info().default_input, |s| (s, s));
+    let files = classify_inputs(images)?;
     let limits = ImageLimits::default();
     let mut session = model.session(SessionOptions { threads: args.threads, ..Default::default() })?;
-    let mut results = Vec::new();
-    for path in images {
-        let img = image_input::read_image(path, &limits)?;
-        let chw = image_input::preprocess(&img, h, w, norm)?;
-        let x = Tensor::new(vec![1, 3, h, w], chw)?;
-        let logits = session.run(&x)?;
-        let mut probs = logits.data().to_vec();
-        stairnet_ops::f32::softmax::softmax_inplace(&mut probs);
-        let (best, _) =
-            probs
-                .iter()
-                .enumerate()
-                .fold((0, f32::NEG_INFINITY), |acc, (i, &p)| if p > acc.1 { (i, p) } else { acc });
-        results.push((path.display().to_string(), img.format.name(), best, probs));
-    }
+    session.prepare(1, h, w)?;
     let classes = &model.info().classes;
+    let mut results = Vec::new();
+    let mut failed = 0usize;
+    let mut progress = Progress::new("classifying", Some(files.len() as u64));
+    for path in &files {
+        match classify_one(&mut session, path, &limits, (h, w), norm) {
+            Ok(c) => {
+                if json {
+                    results.push(json!({"image": path.display().to_string(), "format": c.format,
+                        "class": classes[c.best], "index": c.best, "probabilities": c.probs, "logits": c.logits}));
+                } else {
+                    let parts: Vec<String> =
+                        classes.iter().zip(&c.probs).map(|(c, v)| format!("{c}={v:.4}")).collect();
+                    progress.clear();
+                    crate::outln!(
+                        "{}: {} ({:.4})  {}",
+                        path.display(),
+                        classes[c.best],
+                        c.probs[c.best],
+                        parts.join(" ")
+                    );
+                }
+            }
+            // One image given: its error is the command's error (one line).
+            Err(e) if strict || files.len() == 1 => return Err(e),
+            Err(e) => {
+                failed += 1;
+                progress.clear();
+                eprintln!("stairnet: error: {e}");
+                if json {
+                    results.push(json!({"image": path.display().to_string(), "error": e.0}));
+                }
+            }
+        }
+        progress.tick();
+    }
+    drop(progress);
     if json {
-        let items: Vec<_> = results
-            .iter()
-            .map(|(p, fmt, best, probs)| {
-                let pm: serde_json::Map<String, serde_json::Value> =
-                    classes.iter().zip(probs).map(|(c, &v)| (c.clone(), json!(v))).collect();
-                json!({"image": p, "format": fmt, "class": classes[*best], "index": best, "probabilities": pm})
-            })
-            .collect();
         crate::outln!(
             "{}",
-            json!({"arch": model.info().arch, "preprocess": norm.name(), "input_size": [h, w], "results": items})
+            json!({"arch": model.info().arch, "preprocess": norm.name(), "input_size": [h, w],
+            "classes": classes, "results": results})
         );
-    } else {
-        for (p, _, best, probs) in &results {
-            let parts: Vec<String> = classes.iter().zip(probs).map(|(c, v)| format!("{c}={v:.4}")).collect();
-            crate::outln!("{p}: {} ({:.4})  {}", classes[*best], probs[*best], parts.join(" "));
-        }
+    }
+    if failed > 0 {
+        return Err(CliError(format!(
+            "{} of {} could not be classified",
+            failed,
+            plural(files.len(), "image", "images")
+        )));
     }
     Ok(())
 }
 
 fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: bool) -> Result<(), CliError> {
-    let file = WeightFile::read(weights)?;
-    let model = Arc::new(models::build(arch, &file, &BuildOptions::default())?);
+    let file = read_weights(weights, "weights")?;
+    let model = Arc::new(build_model(arch, weights, &file, &BuildOptions::default())?);
     let i = &model.info();
     let (h, w) = input_size.map_or(i.default_input, |s| (s, s));
     let layers = model.layers(h, w)?;
     let macs: u64 = layers.iter().map(|l| l.macs).sum();
     let attn_macs = model.plan(1, h, w)?.attention_macs();
-    let format = model.format().map_or("f32", |f| f.name());
+    let format = format_label(&model, &file);
     let file_bytes: u64 = file.names().filter_map(|n| file.get(n)).map(|t| t.data.len() as u64).sum();
     let mut session = model.session(SessionOptions { threads: 1, ..Default::default() })?;
     session.prepare(1, h, w)?;
     let arena = session.arena_bytes();
-    let packed = model.quant().map_or(model.packed_weight_bytes(), |q| q.weight_bytes);
+    let packed = model.packed_weight_bytes();
     if json {
         let rows: Vec<_> = layers
             .iter()

@@ -1,33 +1,31 @@
 //! `stairnet demo` (also the default with no subcommand): the bundled MobileNetV2 fixture,
-//! run and compared with the PyTorch reference.
+//! run and compared with the PyTorch reference. The fixture is compiled into the binary
+//! ([`crate::bundled`]), so an installed `stairnet` needs no source tree.
 
-use crate::cli::{read_input, CliError};
+use crate::bundled::{DEMO_CASE, MNV2_IO, MNV2_WEIGHTS};
+use crate::cli::CliError;
 use stairnet_engine::weight_file::WeightFile;
 use stairnet_engine::{SessionOptions, Tensor};
 use stairnet_models::{self as models, BuildOptions};
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-/// The full-size fixture bundled with the repository.
-fn fixture_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/mnv2_timm_w100_224_f16")
-}
-
+/// Runs the demo with `threads` workers (0 = all cores).
 pub fn run(threads: usize) -> Result<(), CliError> {
-    let dir = fixture_dir();
-    let weights = dir.join("weights.safetensors");
-    let io = dir.join("io.safetensors");
+    crate::cli::check_threads(threads)?;
+    let bundled = |e: &dyn std::fmt::Display| CliError(format!("bundled fixture {DEMO_CASE}: {e}"));
     let t0 = Instant::now();
-    let file = WeightFile::read(&weights)?;
+    let file = WeightFile::from_bytes(MNV2_WEIGHTS).map_err(|e| bundled(&e))?;
     let model = Arc::new(models::build(None, &file, &BuildOptions::default())?);
     let startup = t0.elapsed();
-    let x = read_input(&io)?;
-    let reference = WeightFile::read(&io)?;
-    let expected = reference
-        .get("output")
-        .ok_or_else(|| CliError(format!("{}: no tensor `output`", io.display())))?
-        .to_f32()?;
+    let reference = WeightFile::from_bytes(MNV2_IO).map_err(|e| bundled(&e))?;
+    let tensor = |name: &str| {
+        let t = reference.get(name).ok_or_else(|| bundled(&format!("no tensor `{name}`")))?;
+        Ok::<_, CliError>((t.shape.clone(), t.to_f32().map_err(|e| bundled(&e))?))
+    };
+    let (shape, data) = tensor("input")?;
+    let x = Tensor::new(shape, data)?;
+    let (_, expected) = tensor("output")?;
     let mut session = model.session(SessionOptions { threads, ..Default::default() })?;
     let y: Tensor = session.run(&x)?;
     let t1 = Instant::now();
@@ -38,7 +36,7 @@ pub fn run(threads: usize) -> Result<(), CliError> {
     let per_run = t1.elapsed().as_secs_f64() * 1e3 / runs as f64;
     let max_ref = expected.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     let max_diff = y.data().iter().zip(&expected).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-    crate::outln!("stairnet demo: {} on {}", model.info().arch, weights.display());
+    crate::outln!("stairnet demo: {} on the bundled {DEMO_CASE} fixture", model.info().arch);
     crate::outln!(
         "  input {:?}, {} thread(s), {} kernels, startup {:.1} ms",
         x.shape(),

@@ -3,8 +3,11 @@
 //! The binary itself is the root package's `stairnet` bin (feature `cli`), which calls [`main`].
 
 mod bench;
+mod bundled;
 mod cli;
 mod demo;
+mod files;
+mod progress;
 mod quantize;
 mod random;
 mod report;

@@ -1,8 +1,10 @@
 //! `stairnet quantize`: post-training quantization into the formats of QUANTIZED.md.
 
-use crate::cli::{parse_isa, CliError};
+use crate::cli::{arch_help, build_model, check_threads, parse_isa, CliError, DEFAULT_THREADS};
+use crate::files::{in_file, plural, read_weights, walk_images};
+use crate::progress::Progress;
 use clap::Args;
-use stairnet_engine::image_input::{self, ImageLimits};
+use stairnet_engine::image_input::{self, ImageError, ImageLimits};
 use stairnet_engine::quant::calibrate::{calibrate, Method};
 use stairnet_engine::quant::write::{quantized_tensors, write_quantized, OwnedTensor};
 use stairnet_engine::quant::QFormat;
@@ -17,8 +19,7 @@ use std::sync::Arc;
 /// Arguments of `stairnet quantize`.
 #[derive(Args, Clone)]
 pub struct QuantizeArgs {
-    /// Architecture; default: the weights' `arch` metadata.
-    #[arg(long)]
+    #[arg(long, help = arch_help())]
     pub arch: Option<String>,
     /// Float weight file (a PyTorch state_dict).
     #[arg(long)]
@@ -26,9 +27,9 @@ pub struct QuantizeArgs {
     /// Format: f16, dynamic-int8, int16x8 or int8.
     #[arg(long)]
     pub mode: String,
-    /// Representative inputs: a folder of images, or a safetensors file with tensor `input`
-    /// [N, 3, H, W] (F32 or F16, normalised as `stairnet run` reads it). Needed by int8 and
-    /// int16x8.
+    /// Representative inputs: a folder of images (walked recursively, in name order; other
+    /// files skipped), or a safetensors file with tensor `input` [N, 3, H, W] (F32 or F16,
+    /// normalised as `stairnet run` reads it). Needed by int8 and int16x8.
     #[arg(long)]
     pub calibration: Option<PathBuf>,
     /// Output file (written atomically).
@@ -44,7 +45,7 @@ pub struct QuantizeArgs {
     #[arg(long)]
     pub input_size: Option<usize>,
     /// Worker threads for calibration (0 = all cores).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = DEFAULT_THREADS)]
     pub threads: usize,
 }
 
@@ -58,19 +59,21 @@ enum Source {
 
 fn read_calibration(path: &Path, model: &Model, size: Option<usize>) -> Result<Source, CliError> {
     if path.is_dir() {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(path)
-            .map_err(|e| CliError(format!("{}: {e}", path.display())))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file())
-            .collect();
-        files.sort();
+        let (files, skipped) = walk_images(path)?;
+        if skipped > 0 {
+            eprintln!(
+                "stairnet quantize: skipped {} in {} (not PNG, JPEG, BMP or PNM by content)",
+                plural(skipped, "file", "files"),
+                path.display()
+            );
+        }
         if files.is_empty() {
-            return Err(CliError(format!("{}: no calibration images", path.display())));
+            return Err(CliError(format!("--calibration {}: no images in this folder", path.display())));
         }
         let (h, w) = size.map_or(model.info().default_input, |s| (s, s));
         return Ok(Source::Images(files, h, w));
     }
-    let file = WeightFile::read(path)?;
+    let file = read_weights(path, "calibration")?;
     let t =
         file.get("input").ok_or_else(|| CliError(format!("{}: no tensor named `input`", path.display())))?;
     if !matches!(t.dtype, DType::F32 | DType::F16) || t.shape.len() != 4 {
@@ -81,10 +84,19 @@ fn read_calibration(path: &Path, model: &Model, size: Option<usize>) -> Result<S
             t.shape
         )));
     }
-    Ok(Source::Tensor(Tensor::new(t.shape.clone(), t.to_f32()?)?))
+    let data = t.to_f32().map_err(|e| in_file(path, e))?;
+    Tensor::new(t.shape.clone(), data).map(Source::Tensor).map_err(|e| in_file(path, e))
 }
 
 impl Source {
+    /// Number of calibration inputs.
+    fn len(&self) -> usize {
+        match self {
+            Source::Tensor(t) => t.shape()[0],
+            Source::Images(files, ..) => files.len(),
+        }
+    }
+
     fn batches(&self, model: &Model) -> Box<dyn Iterator<Item = Result<Tensor, Error>> + '_> {
         let norm = model.info().normalization;
         match self {
@@ -97,9 +109,16 @@ impl Source {
             }
             Source::Images(files, h, w) => {
                 let limits = ImageLimits::default();
-                Box::new(files.iter().map(move |p| {
-                    let img = image_input::read_image(p, &limits).map_err(Error::Image)?;
-                    let chw = image_input::preprocess(&img, *h, *w, norm).map_err(Error::Image)?;
+                Box::new(files.iter().enumerate().map(move |(index, p)| {
+                    let in_file = |e: ImageError| {
+                        Error::Image(ImageError::InFile {
+                            index,
+                            path: p.display().to_string(),
+                            source: Box::new(e),
+                        })
+                    };
+                    let img = image_input::read_image(p, &limits).map_err(in_file)?;
+                    let chw = image_input::preprocess(&img, *h, *w, norm).map_err(in_file)?;
                     Tensor::new(vec![1, 3, *h, *w], chw)
                 }))
             }
@@ -148,16 +167,17 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
         inputs.push(c);
     }
     crate::cli::check_output_path(&a.output, &inputs)?;
+    check_threads(a.threads)?;
     let mut opts = parse_isa(None)?;
     opts.record_layers = true;
-    let file = WeightFile::read(&a.weights)?;
-    if stairnet_engine::quant::QFormat::of_file(&file)?.is_some() {
+    let file = read_weights(&a.weights, "weights")?;
+    if QFormat::of_file(&file).map_err(|e| in_file(&a.weights, e))?.is_some() {
         return Err(CliError(format!(
             "{} is already quantized; quantize the float weights",
             a.weights.display()
         )));
     }
-    let model = Arc::new(models::build(a.arch.as_deref(), &file, &opts)?);
+    let model = Arc::new(build_model(a.arch.as_deref(), &a.weights, &file, &opts)?);
     let arch = model.info().arch.clone();
     if !models::CONV_ARCHS.contains(&arch.as_str()) && format != QFormat::F16 {
         return Err(CliError(format!("{arch}: {} covers MobileNetV1/V2 only", format.name())));
@@ -168,7 +188,21 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
             .as_ref()
             .ok_or_else(|| CliError(format!("--mode {} needs --calibration", format.name())))?;
         let src = read_calibration(cal, &model, a.input_size)?;
-        Some(calibrate(&model, || src.batches(&model), method, a.threads)?)
+        // Calibration runs over the inputs once per pass; the progress line counts inputs.
+        let progress = std::cell::RefCell::new(Progress::new("calibrating", None));
+        let passes = std::cell::Cell::new(0usize);
+        let batches = || {
+            passes.set(passes.get() + 1);
+            progress.borrow_mut().set_label(format!(
+                "calibrating (pass {}, {} inputs)",
+                passes.get(),
+                src.len()
+            ));
+            src.batches(&model).inspect(|_| progress.borrow_mut().tick())
+        };
+        let ranges = calibrate(&model, batches, method, a.threads).map_err(|e| in_file(cal, e))?;
+        drop(progress);
+        Some(ranges)
     } else {
         None
     };
@@ -188,7 +222,8 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
             extra.insert(key.clone(), v.clone());
         }
     }
-    write_quantized(&a.output, &tensors, format, &arch, rounding, ranges.as_ref(), &method.name(), &extra)?;
+    write_quantized(&a.output, &tensors, format, &arch, rounding, ranges.as_ref(), &method.name(), &extra)
+        .map_err(|e| in_file(&a.output, e))?;
     let bytes: usize = tensors.iter().map(|t| t.data.len()).sum();
     eprintln!(
         "stairnet quantize: {arch} -> {} ({}, {} tensor bytes{})",
@@ -196,8 +231,8 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
         format.name(),
         crate::cli::group(bytes as u64),
         ranges.as_ref().map_or(String::new(), |r| format!(
-            ", {} calibration images, {}",
-            r.samples,
+            ", {}, {}",
+            plural(r.samples, "calibration input", "calibration inputs"),
             method.name()
         ))
     );

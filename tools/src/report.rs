@@ -5,6 +5,8 @@
 //! float32, and batch-1 latency at 1 and 2 threads.
 
 use crate::cli::{parse_isa, CliError};
+use crate::files::{in_file, read_weights};
+use crate::progress::Progress;
 use stairnet_engine::image_input::Normalization;
 use stairnet_engine::quant::calibrate::{calibrate, Method};
 use stairnet_engine::quant::write::{quantized_tensors, write_quantized};
@@ -156,17 +158,27 @@ fn latency(model: &Arc<Model>, x: &Tensor, threads: usize, runs: usize) -> Resul
     Ok(t[t.len() / 2])
 }
 
-/// The bundled float weights of each reported model.
-fn fixtures() -> [(&'static str, PathBuf); 2] {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures");
-    [
-        ("mobilenetv2_100", root.join("mnv2_timm_w100_224_f16/weights.safetensors")),
-        ("mobilenetv1_025", root.join("mnv1_timm_w025_96_f16/weights.safetensors")),
-    ]
-}
+/// The bundled float weights of each reported model (compiled in: [`crate::bundled`]).
+const FIXTURES: [(&str, &[u8]); 2] =
+    [("mobilenetv2_100", crate::bundled::MNV2_WEIGHTS), ("mobilenetv1_025", crate::bundled::MNV1_WEIGHTS)];
+
+/// Most scenes per set (they are held in memory: 0.6 MB each at 224x224).
+const MAX_SCENES: usize = 1000;
 
 /// Runs `stairnet quant-report`.
 pub fn run(a: &ReportArgs) -> Result<(), CliError> {
+    for (name, v, max) in [
+        ("calibration", a.calibration, MAX_SCENES),
+        ("heldout", a.heldout, MAX_SCENES),
+        ("runs", a.runs, 1_000_000),
+    ] {
+        if v == 0 || v > max {
+            return Err(CliError(format!("--{name} {v}: must be in 1..={max}")));
+        }
+    }
+    if let Some(p) = &a.output {
+        crate::cli::check_output_path(p, &[])?;
+    }
     let tmp = match &a.keep {
         Some(d) => d.clone(),
         None => std::env::temp_dir().join(format!("stairnet-quant-report-{}", std::process::id())),
@@ -176,9 +188,15 @@ pub fn run(a: &ReportArgs) -> Result<(), CliError> {
     let mut counts = (0, 0);
     md.push_str("| model | format | weight bytes | top-1 agreement | logit SQNR (dB) | 1 thread (ms) | 2 threads (ms) | arena bytes |\n");
     md.push_str("|---|---|---:|---:|---:|---:|---:|---:|\n");
-    for (arch, fixture) in fixtures() {
-        let path = a.dataset.as_ref().map_or(fixture, |d| d.join(format!("{arch}.safetensors")));
-        let file = WeightFile::read(&path)?;
+    let steps = FIXTURES.len() * (2 + QFormat::ALL.len());
+    let mut progress = Progress::new("quant-report", Some(steps as u64));
+    for (arch, fixture) in FIXTURES {
+        progress.set_label(format!("quant-report: {arch}"));
+        let file = match &a.dataset {
+            Some(d) => read_weights(&d.join(format!("{arch}.safetensors")), "dataset")?,
+            None => WeightFile::from_bytes(fixture)
+                .map_err(|e| CliError(format!("bundled {arch} fixture: {e}")))?,
+        };
         let mut opts = parse_isa(None)?;
         opts.record_layers = true;
         let float = Arc::new(models::build(Some(arch), &file, &opts)?);
@@ -193,9 +211,12 @@ pub fn run(a: &ReportArgs) -> Result<(), CliError> {
                 (scenes(1_000_000, a.calibration, h, w, norm)?, scenes(2_000_000, a.heldout, h, w, norm)?)
             }
         };
-        let (h, w) = (held[0].shape()[2], held[0].shape()[3]);
+        let Some((h, w)) = held.first().map(|x| (x.shape()[2], x.shape()[3])) else {
+            return Err(CliError(format!("{arch}: no held-out inputs")));
+        };
         counts = (cal.len(), held.len());
         let ranges = calibrate(&float, || cal.iter().cloned().map(Ok), Method::MinMax, 0)?;
+        progress.tick();
         let reference = logits(&float, &held)?;
         let float_bytes: usize =
             float.source_layers().iter().map(|l| 4 * (l.weight.len() + l.bias.len())).sum();
@@ -214,7 +235,8 @@ pub fn run(a: &ReportArgs) -> Result<(), CliError> {
                 &BTreeMap::new(),
             )?;
             let bytes = tensors.iter().map(|t| t.data.len()).sum();
-            let model = Arc::new(models::load(Some(arch), &q, &parse_isa(None)?)?);
+            let model =
+                Arc::new(models::load(Some(arch), &q, &parse_isa(None)?).map_err(|e| in_file(&q, e))?);
             rows.push((format.name().into(), bytes, model));
         }
         for (name, bytes, model) in rows {
@@ -233,6 +255,7 @@ pub fn run(a: &ReportArgs) -> Result<(), CliError> {
             let t2 = latency(&model, &held[0], 2, a.runs)?;
             let mut s = model.session(SessionOptions { threads: 1, ..Default::default() })?;
             s.prepare(1, h, w)?;
+            progress.tick();
             md.push_str(&format!(
                 "| {arch} {h}x{w} | {name} | {} | {}/{} ({:.1}%) | {sqnr} | {t1:.3} | {t2:.3} | {} |\n",
                 crate::cli::group(bytes as u64),
@@ -243,6 +266,7 @@ pub fn run(a: &ReportArgs) -> Result<(), CliError> {
             ));
         }
     }
+    drop(progress);
     if a.keep.is_none() {
         let _ = std::fs::remove_dir_all(&tmp);
     }
@@ -253,7 +277,6 @@ pub fn run(a: &ReportArgs) -> Result<(), CliError> {
     md = format!("{source}; {} calibration and {} held-out inputs per model, min/max calibration, double rounding\n\n{md}", counts.0, counts.1);
     crate::outln!("{md}");
     if let Some(p) = &a.output {
-        crate::cli::check_output_path(p, &[])?;
         let tmp_out = p.with_extension("tmp");
         std::fs::write(&tmp_out, &md).map_err(|e| CliError(format!("{}: {e}", tmp_out.display())))?;
         std::fs::rename(&tmp_out, p).map_err(|e| CliError(format!("{}: {e}", p.display())))?;
