@@ -6,6 +6,7 @@ use std::path::Path;
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, Limits};
 
 use super::detect::{detect_format, DetectedFormat};
+use super::f32_to_u8;
 use super::{DecodedImage, ImageError, ImageFormatName, ImageLimits, SourceColor};
 
 /// Decodes an image from memory. The format is detected from the content
@@ -159,14 +160,6 @@ fn map_image_error(
 #[inline]
 pub(super) fn u16_to_u8(v: u16) -> u8 {
     ((u32::from(v) + 128) / 257) as u8
-}
-
-/// Float to 8-bit: NaN/Inf is an error; otherwise `round(clamp(v, 0, 1) * 255)`.
-pub(super) fn f32_to_u8(src: &[f32]) -> Result<Vec<u8>, ImageError> {
-    if src.iter().any(|v| !v.is_finite()) {
-        return Err(ImageError::NonFiniteInput);
-    }
-    Ok(src.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect())
 }
 
 /// Converts by the colour policy: grey replicated, 16-bit scaled, alpha dropped (no

@@ -71,11 +71,20 @@ use std::path::Path;
 mod decode;
 mod detect;
 pub mod resize;
+#[cfg(feature = "image")]
 mod structure;
 
 #[cfg(feature = "image")]
 pub use decode::{decode_image, read_image};
 pub use detect::{detect_format, DetectedFormat};
+
+/// Float to 8-bit: NaN/Inf is an error; otherwise `round(clamp(v, 0, 1) * 255)`.
+fn f32_to_u8(src: &[f32]) -> Result<Vec<u8>, ImageError> {
+    if src.iter().any(|v| !v.is_finite()) {
+        return Err(ImageError::NonFiniteInput);
+    }
+    Ok(src.iter().map(|&v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect())
+}
 
 /// How pixels become model input values.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -332,7 +341,7 @@ impl DecodedImage {
                 reason: format!("float RGB buffer has {} values, {width}x{height}x3 needs {n}", rgb.len()),
             });
         }
-        let out = decode::f32_to_u8(rgb)?;
+        let out = f32_to_u8(rgb)?;
         Ok(DecodedImage { width, height, format, source_color: SourceColor::Rgb32F, rgb: out })
     }
 

@@ -31,7 +31,7 @@ impl Lut8 {
         Lut8 { table }
     }
 
-    /// HARD_SWISH `x · relu6(x + 3) / 6` (the [choice] of §3: a LUT, within 1 LSB of TFLite's
+    /// HARD_SWISH `x · relu6(x + 3) / 6` (the choice of §3: a LUT, within 1 LSB of TFLite's
     /// fixed-point kernel).
     pub fn hard_swish(input: QuantParams, output: QuantParams) -> Lut8 {
         Lut8::new(|x| x * (x + 3.0).clamp(0.0, 6.0) / 6.0, input, output)

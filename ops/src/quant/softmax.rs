@@ -1,6 +1,6 @@
 //! int8 SOFTMAX over the last axis, following TFLite's *optimized* int8 kernel
 //! (`optimized_ops::Softmax` with the float table of `PopulateSoftmaxLookupTable`, the
-//! x86 / non-`TFLITE_SOFTMAX_USE_UINT16_LUT` path), the [choice] of QUANTIZATION.md §3:
+//! x86 / non-`TFLITE_SOFTMAX_USE_UINT16_LUT` path), the choice of QUANTIZATION.md §3:
 //!
 //! - `table[255 − k] = expf((−s_in · β) · k)` for `k = 0..=255` (f32);
 //! - per row: `max` of the row; `sum = Σ_j table[255 − max + x_j]` in f32, in order;

@@ -4,7 +4,7 @@
 //! taps are 0); per block of 8 output channels every pair of patch values is broadcast
 //! against the block's int16 weight pairs (`vpmaddwd`, exact: products of int8 and int9
 //! values), up to 4 pixels sharing each weight load. Requantisation is vectorised
-//! ([`Req256`]), prepared once per call for up to 8 blocks.
+//! (`Req256`), prepared once per call for up to 8 blocks.
 
 use super::{scalar, PackedQConv, QConvVariant};
 use crate::f32::conv::ConvShape;

@@ -7,7 +7,7 @@
 //! column `kx` adds those 2 taps for 8 channels (products of int8 values: no saturation). The
 //! bias is corrected by `−zp_in · Σ w`, so padded rows and columns read `zp_in`. Output pixels
 //! go in blocks sharing column vectors (4 at 3x3 stride 1, 2 otherwise); requantisation is
-//! vectorised ([`Req256`]). Channel tails (fewer than 8 left) go through a small stack copy.
+//! vectorised (`Req256`). Channel tails (fewer than 8 left) go through a small stack copy.
 
 use super::{PackedQDw, QDwVariant};
 use crate::f32::dwconv::DwShape;

@@ -9,10 +9,10 @@
 //! 3x3 kernels at strides 1 and 2 (MobileNet's depthwise layers) take the path of `k3`: channel
 //! groups walked over all rows with their constants in registers, two output rows per column
 //! vector at vertical stride 1, sliding columns, 64-channel blocks transposed by unpacks at
-//! vertical stride 2 (`k3w`), the offset-form requantisation [`Fast512`](super::vreq) and four
+//! vertical stride 2 (`k3w`), the offset-form requantisation `Fast512` (`super::vreq`) and four
 //! outputs narrowed at once. Other kernels and strides run the general path below: per output
 //! row and channel group, column vectors built by two `vinserti32x4` and one `vpermb`, output
-//! pixels in blocks of 4 sharing them, requantisation by [`Req512`].
+//! pixels in blocks of 4 sharing them, requantisation by `Req512`.
 //!
 //! Needs AVX-512 F/BW/VL plus VNNI (`vpdpbusd`), VBMI (`vpermb`) and IFMA (`vpmadd52luq`).
 
