@@ -781,3 +781,174 @@ fn readme_quantize_table_matches_quantize() {
         }
     }
 }
+
+/// RELIABILITY.md's hostile-use list: every command with absurd counts, wrong files in every
+/// file argument and bad output paths gives one line on stderr, exit status 1, no panic or
+/// abort, and writes nothing. (Huge `--input-size` waits for the plan memory limit, #18
+/// item 4.)
+#[test]
+fn hostile_use_of_every_command_is_one_line_and_writes_nothing() {
+    let d = tmpdir("hostile");
+    let out_dir = d.join("out");
+    std::fs::create_dir_all(&out_dir).unwrap();
+    let png_file = d.join("photo.png");
+    std::fs::write(&png_file, png(1)).unwrap();
+    let text = d.join("notes.txt");
+    std::fs::write(&text, "hello\n").unwrap();
+    let empty = d.join("empty.safetensors");
+    std::fs::write(&empty, b"").unwrap();
+    let folder = d.join("folder");
+    std::fs::create_dir_all(&folder).unwrap();
+    std::fs::write(folder.join("readme.md"), "no images here").unwrap();
+    let missing = d.join("missing.safetensors");
+    // Copies, so that a command that wrongly writes over an input cannot touch the fixtures.
+    let copy = |from: &str, name: &str| {
+        let to = d.join(name);
+        std::fs::copy(fixtures().join(from), &to).unwrap();
+        s(&to)
+    };
+    let w = copy("mnv1_timm_w025_96_f16/weights.safetensors", "weights.safetensors");
+    let io = copy("q_mnv1_w025_96_int8/io.safetensors", "io.safetensors");
+    let cal = copy("q_mnv1_w025_96_int8/calibration.safetensors", "calibration.safetensors");
+    let img = s(&png_file);
+    let o = s(&out_dir.join("o.safetensors"));
+    let wrong_files = [s(&png_file), s(&text), s(&empty), s(&folder), s(&missing)];
+    let mut cases: Vec<(String, Vec<String>)> = Vec::new();
+    let mut add =
+        |what: String, args: &[&str]| cases.push((what, args.iter().map(|a| a.to_string()).collect()));
+    for f in &wrong_files {
+        let name = Path::new(f).file_name().unwrap().to_string_lossy().to_string();
+        add(format!("run --weights {name}"), &["run", "--weights", f, "--input", &io, "--output", &o]);
+        add(format!("run --input {name}"), &["run", "--weights", &w, "--input", f, "--output", &o]);
+        add(format!("classify --weights {name}"), &["classify", "--weights", f, &img]);
+        add(format!("info --weights {name}"), &["info", "--weights", f]);
+        add(format!("bench --weights {name}"), &["bench", "--weights", f, "--runs", "1"]);
+        add(
+            format!("quantize --weights {name}"),
+            &["quantize", "--mode", "f16", "--weights", f, "--output", &o],
+        );
+        add(
+            format!("quantize --calibration {name}"),
+            &["quantize", "--mode", "int8", "--weights", &w, "--calibration", f, "--output", &o],
+        );
+    }
+    for f in [s(&text), s(&empty), s(&folder), s(&missing), w.clone()] {
+        let name = Path::new(&f).file_name().unwrap().to_string_lossy().to_string();
+        add(format!("classify IMAGE={name}"), &["classify", "--weights", &w, &f]);
+    }
+    let dataset = d.join("dataset");
+    std::fs::create_dir_all(&dataset).unwrap();
+    std::fs::copy(&png_file, dataset.join("mobilenetv2_100.safetensors")).unwrap();
+    add("quant-report --dataset (a PNG inside)".into(), &["quant-report", "--dataset", &s(&dataset)]);
+    add("quant-report --dataset missing".into(), &["quant-report", "--dataset", &s(&missing)]);
+    // Output paths: missing folder, a folder, an input of the same command.
+    let no_dir = s(&d.join("no/such/dir/o.safetensors"));
+    let folder_out = s(&out_dir);
+    for (what, out) in [("missing folder", no_dir.as_str()), ("a folder", &folder_out)] {
+        add(format!("run --output {what}"), &["run", "--weights", &w, "--input", &io, "--output", out]);
+        add(
+            format!("quantize --output {what}"),
+            &["quantize", "--mode", "f16", "--weights", &w, "--output", out],
+        );
+        add(format!("quant-report --output {what}"), &["quant-report", "--output", out]);
+    }
+    add("run --output the input".into(), &["run", "--weights", &w, "--input", &io, "--output", &io]);
+    add("run --output the weights".into(), &["run", "--weights", &w, "--input", &io, "--output", &w]);
+    add(
+        "quantize --output the weights".into(),
+        &["quantize", "--mode", "f16", "--weights", &w, "--output", &w],
+    );
+    add(
+        "quantize --output the calibration".into(),
+        &["quantize", "--mode", "int8", "--weights", &w, "--calibration", &cal, "--output", &cal],
+    );
+    // Absurd counts.
+    let absurd = "1000000";
+    add(
+        "run --threads 10^6".into(),
+        &["run", "--weights", &w, "--input", &io, "--output", &o, "--threads", absurd],
+    );
+    add("classify --threads 10^6".into(), &["classify", "--weights", &w, &img, "--threads", absurd]);
+    add("bench --threads 10^6".into(), &["bench", "--threads", absurd]);
+    add(
+        "quantize --threads 10^6".into(),
+        &[
+            "quantize",
+            "--mode",
+            "int8",
+            "--weights",
+            &w,
+            "--calibration",
+            &cal,
+            "--output",
+            &o,
+            "--threads",
+            absurd,
+        ],
+    );
+    add("demo --threads 10^6".into(), &["demo", "--threads", absurd]);
+    add("bench --runs 10^18".into(), &["bench", "--runs", "1000000000000000000"]);
+    add("bench --runs 0".into(), &["bench", "--runs", "0"]);
+    add("bench --warmup 10^18".into(), &["bench", "--warmup", "1000000000000000000"]);
+    add("usage: bench --threads -1".into(), &["bench", "--threads", "-1"]);
+    add("usage: info --bogus".into(), &["info", "--bogus"]);
+    add("usage: run without --weights".into(), &["run", "--input", &io]);
+    add("quant-report --calibration 10^9".into(), &["quant-report", "--calibration", "1000000000"]);
+    add("quant-report --heldout 0".into(), &["quant-report", "--heldout", "0"]);
+    add("quant-report --runs 10^12".into(), &["quant-report", "--runs", "1000000000000"]);
+    add(
+        "quantize --percentile 1e300".into(),
+        &[
+            "quantize",
+            "--mode",
+            "int8",
+            "--weights",
+            &w,
+            "--calibration",
+            &cal,
+            "--output",
+            &o,
+            "--percentile",
+            "1e300",
+        ],
+    );
+    add(
+        "quantize --percentile NaN".into(),
+        &[
+            "quantize",
+            "--mode",
+            "int8",
+            "--weights",
+            &w,
+            "--calibration",
+            &cal,
+            "--output",
+            &o,
+            "--percentile",
+            "NaN",
+        ],
+    );
+    add("info --input-size 0".into(), &["info", "--weights", &w, "--input-size", "0"]);
+    add("classify --input-size 0".into(), &["classify", "--weights", &w, &img, "--input-size", "0"]);
+    add("bench --input-size 0".into(), &["bench", "--input-size", "0", "--runs", "1"]);
+
+    let sizes: Vec<u64> = [&w, &io, &cal].iter().map(|p| std::fs::metadata(p).unwrap().len()).collect();
+    let mut report = Vec::new();
+    for (what, args) in &cases {
+        let out = bin().args(args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        // Usage errors (malformed arguments) exit 2, the others 1; all are one line.
+        let usage = what.starts_with("usage: ");
+        assert!(!stderr.contains("panicked"), "{what}: {stderr}");
+        assert_eq!(out.status.code(), Some(if usage { 2 } else { 1 }), "{what}: {stderr}");
+        assert_eq!(stderr.trim_end().lines().count(), 1, "{what}: not one line: {stderr}");
+        assert!(stderr.starts_with("stairnet: error: "), "{what}: {stderr}");
+        let left: Vec<_> = std::fs::read_dir(&out_dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert!(left.is_empty(), "{what}: left {left:?}");
+        let inputs: Vec<u64> = [&w, &io, &cal].iter().map(|p| std::fs::metadata(p).unwrap().len()).collect();
+        assert_eq!(inputs, sizes, "{what}: an input file changed");
+        report.push(format!("{what}: {}", stderr.trim_end().lines().next().unwrap_or_default()));
+    }
+    assert!(cases.len() >= 60, "{}", cases.len());
+    println!("{} hostile uses, all clean:\n{}", cases.len(), report.join("\n"));
+}

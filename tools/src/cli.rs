@@ -42,6 +42,7 @@ impl From<image_input::ImageError> for CliError {
     }
 }
 
+/// The command line.
 #[derive(Parser)]
 #[command(
     name = "stairnet",
@@ -49,7 +50,7 @@ impl From<image_input::ImageError> for CliError {
     about = "StairNet inference engine: run, classify, inspect, benchmark",
     after_help = architectures_help()
 )]
-struct Cli {
+pub struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -101,7 +102,7 @@ pub struct ModelArgs {
 }
 
 #[derive(Subcommand)]
-enum Command {
+pub enum Command {
     /// Run a model on a safetensors input tensor `input` (f32 NCHW); write logits as `output`.
     Run {
         #[command(flatten)]
@@ -169,9 +170,34 @@ enum Command {
     },
 }
 
-/// Parses the command line and runs the command.
-pub fn main() -> Result<(), CliError> {
-    let cli = Cli::parse();
+/// A usage error (unknown option, missing argument, bad number) as one line: clap's message
+/// up to its usage block, joined.
+pub fn usage_error(e: &clap::Error) -> String {
+    let text = e.render().to_string();
+    let parts: Vec<&str> = text
+        .lines()
+        .take_while(|l| !l.starts_with("Usage:"))
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    let msg = parts.join(" ");
+    format!("{} (see --help)", msg.strip_prefix("error: ").unwrap_or(&msg))
+}
+
+/// Parses the command line: `Ok(None)` when clap printed help or the version.
+pub fn parse() -> Result<Option<Cli>, String> {
+    use clap::error::ErrorKind;
+    match Cli::try_parse() {
+        Ok(c) => Ok(Some(c)),
+        Err(e) if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) => {
+            e.exit();
+        }
+        Err(e) => Err(usage_error(&e)),
+    }
+}
+
+/// Runs a parsed command line.
+pub fn main(cli: Cli) -> Result<(), CliError> {
     match cli.command {
         None => demo::run(DEFAULT_THREADS),
         Some(Command::Demo { threads }) => demo::run(threads),
@@ -300,15 +326,19 @@ fn classify_inputs(args: &[PathBuf]) -> Result<Vec<PathBuf>, CliError> {
     for a in args {
         if a.is_dir() {
             let (images, skipped) = walk_images(a)?;
+            if images.is_empty() {
+                return Err(CliError(format!(
+                    "{}: no images in this folder ({} not PNG, JPEG, BMP or PNM by content)",
+                    a.display(),
+                    plural(skipped, "file", "files")
+                )));
+            }
             if skipped > 0 {
                 eprintln!(
                     "stairnet: skipped {} in {} (not PNG, JPEG, BMP or PNM by content)",
                     plural(skipped, "file", "files"),
                     a.display()
                 );
-            }
-            if images.is_empty() {
-                return Err(CliError(format!("{}: no images in this folder", a.display())));
             }
             files.extend(images);
         } else {

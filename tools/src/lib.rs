@@ -26,10 +26,18 @@ macro_rules! outln {
     }};
 }
 
-/// Parses the command line, runs the command and maps an error to one line on stderr and
-/// exit status 1.
+/// Parses the command line, runs the command and maps an error to one line on stderr: exit
+/// status 1, or 2 for a usage error (unknown option, missing or malformed argument).
 pub fn main() -> ExitCode {
-    match cli::main() {
+    let cli = match cli::parse() {
+        Ok(Some(c)) => c,
+        Ok(None) => return ExitCode::SUCCESS,
+        Err(usage) => {
+            eprintln!("stairnet: error: {usage}");
+            return ExitCode::from(2);
+        }
+    };
+    match cli::main(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("stairnet: error: {e}");

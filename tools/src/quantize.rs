@@ -60,15 +60,19 @@ enum Source {
 fn read_calibration(path: &Path, model: &Model, size: Option<usize>) -> Result<Source, CliError> {
     if path.is_dir() {
         let (files, skipped) = walk_images(path)?;
+        if files.is_empty() {
+            return Err(CliError(format!(
+                "--calibration {}: no images in this folder ({} not PNG, JPEG, BMP or PNM by content)",
+                path.display(),
+                plural(skipped, "file", "files")
+            )));
+        }
         if skipped > 0 {
             eprintln!(
                 "stairnet quantize: skipped {} in {} (not PNG, JPEG, BMP or PNM by content)",
                 plural(skipped, "file", "files"),
                 path.display()
             );
-        }
-        if files.is_empty() {
-            return Err(CliError(format!("--calibration {}: no images in this folder", path.display())));
         }
         let (h, w) = size.map_or(model.info().default_input, |s| (s, s));
         return Ok(Source::Images(files, h, w));
@@ -160,7 +164,7 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
     let method = match a.percentile {
         None => Method::MinMax,
         Some(p) if p > 50.0 && p <= 100.0 => Method::Percentile(p),
-        Some(p) => return Err(CliError(format!("--percentile {p} must be in (50, 100]"))),
+        Some(p) => return Err(CliError(format!("--percentile {p:?} must be in (50, 100]"))),
     };
     let mut inputs: Vec<&Path> = vec![&a.weights];
     if let Some(c) = &a.calibration {

@@ -179,6 +179,9 @@ pub fn run(a: &ReportArgs) -> Result<(), CliError> {
     if let Some(p) = &a.output {
         crate::cli::check_output_path(p, &[])?;
     }
+    if let Some(d) = a.dataset.as_ref().filter(|d| !d.is_dir()) {
+        return Err(CliError(format!("--dataset {}: not a folder", d.display())));
+    }
     let tmp = match &a.keep {
         Some(d) => d.clone(),
         None => std::env::temp_dir().join(format!("stairnet-quant-report-{}", std::process::id())),
