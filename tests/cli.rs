@@ -783,9 +783,8 @@ fn readme_quantize_table_matches_quantize() {
 }
 
 /// RELIABILITY.md's hostile-use list: every command with absurd counts, wrong files in every
-/// file argument and bad output paths gives one line on stderr, exit status 1, no panic or
-/// abort, and writes nothing. (Huge `--input-size` waits for the plan memory limit, #18
-/// item 4.)
+/// file argument, bad output paths and huge sizes gives one line on stderr, exit status 1
+/// (2 for a malformed command line), no panic or abort, and writes nothing.
 #[test]
 fn hostile_use_of_every_command_is_one_line_and_writes_nothing() {
     let d = tmpdir("hostile");
@@ -932,6 +931,35 @@ fn hostile_use_of_every_command_is_one_line_and_writes_nothing() {
     add("classify --input-size 0".into(), &["classify", "--weights", &w, &img, "--input-size", "0"]);
     add("bench --input-size 0".into(), &["bench", "--input-size", "0", "--runs", "1"]);
 
+    // Huge sizes: refused by the plan's memory limit before anything is allocated.
+    let cal_dir = d.join("cal");
+    std::fs::create_dir_all(&cal_dir).unwrap();
+    std::fs::write(cal_dir.join("one.png"), png(2)).unwrap();
+    let cal_dir = s(&cal_dir);
+    for size in ["20000", "1000000"] {
+        add(format!("info --input-size {size}"), &["info", "--weights", &w, "--input-size", size]);
+        add(
+            format!("classify --input-size {size}"),
+            &["classify", "--weights", &w, &img, "--input-size", size],
+        );
+        add(format!("bench --input-size {size}"), &["bench", "--input-size", size, "--runs", "1"]);
+        add(
+            format!("quantize --input-size {size}"),
+            &[
+                "quantize",
+                "--mode",
+                "int8",
+                "--weights",
+                &w,
+                "--calibration",
+                &cal_dir,
+                "--output",
+                &o,
+                "--input-size",
+                size,
+            ],
+        );
+    }
     let sizes: Vec<u64> = [&w, &io, &cal].iter().map(|p| std::fs::metadata(p).unwrap().len()).collect();
     let mut report = Vec::new();
     for (what, args) in &cases {

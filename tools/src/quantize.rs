@@ -9,7 +9,7 @@ use stairnet_engine::quant::calibrate::{calibrate, Method};
 use stairnet_engine::quant::write::{quantized_tensors, write_quantized, OwnedTensor};
 use stairnet_engine::quant::QFormat;
 use stairnet_engine::weight_file::{DType, WeightFile};
-use stairnet_engine::{Error, Model, Tensor};
+use stairnet_engine::{Error, Model, Tensor, DEFAULT_MAX_MEMORY};
 use stairnet_models as models;
 use stairnet_ops::quant::Rounding;
 use std::collections::BTreeMap;
@@ -93,6 +93,14 @@ fn read_calibration(path: &Path, model: &Model, size: Option<usize>) -> Result<S
 }
 
 impl Source {
+    /// Height and width of the inputs.
+    fn size(&self) -> (usize, usize) {
+        match self {
+            Source::Tensor(t) => (t.shape()[2], t.shape()[3]),
+            Source::Images(_, h, w) => (*h, *w),
+        }
+    }
+
     /// Number of calibration inputs.
     fn len(&self) -> usize {
         match self {
@@ -128,6 +136,22 @@ impl Source {
             }
         }
     }
+}
+
+/// Calibration keeps every layer's output of one input at a time: refuses sizes whose
+/// outputs would exceed the sessions' memory limit, before anything is allocated.
+fn check_calibration_memory(model: &Model, (h, w): (usize, usize)) -> Result<(), CliError> {
+    let bytes = model.layers(h, w)?.iter().fold(4 * 3 * (h as u64).saturating_mul(w as u64), |b, l| {
+        b.saturating_add(4 * l.output.numel() as u64)
+    });
+    if bytes > DEFAULT_MAX_MEMORY {
+        return Err(CliError(format!(
+            "calibration at {h}x{w} would hold {} MiB of layer outputs, over the memory limit of {} MiB (use a smaller --input-size)",
+            bytes.div_ceil(1 << 20),
+            DEFAULT_MAX_MEMORY >> 20
+        )));
+    }
+    Ok(())
 }
 
 /// Every tensor of `file` with float tensors converted to F16 (others unchanged).
@@ -192,6 +216,7 @@ pub fn run(a: &QuantizeArgs) -> Result<(), CliError> {
             .as_ref()
             .ok_or_else(|| CliError(format!("--mode {} needs --calibration", format.name())))?;
         let src = read_calibration(cal, &model, a.input_size)?;
+        check_calibration_memory(&model, src.size())?;
         // Calibration runs over the inputs once per pass; the progress line counts inputs.
         let progress = std::cell::RefCell::new(Progress::new("calibrating", None));
         let passes = std::cell::Cell::new(0usize);
