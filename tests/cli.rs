@@ -744,16 +744,29 @@ fn readme_quantize_table_matches_quantize() {
         })
         .collect();
     let d = tmpdir("readme-quantize");
-    // One fixture per row, with a calibration tensor of its input size.
+    // The temporal model's state_dict: the backbone fixture under `backbone.` plus the head.
+    let temporal = d.join("temporal.safetensors");
+    joined_temporal_weights("tmp_mnv2_w035_lstm_48x40_t5_b2", &temporal);
+    // One weight file per row, with a calibration tensor of its input size.
     let cases = [
-        ("mobilenetv2", "mnv2_timm_w035_64x48_b2_f32", "mnv2_timm_w035_64x48_b2_f32/io.safetensors"),
-        ("mobilenetv1_025", "mnv1_timm_w025_96_f16", "q_mnv1_w025_96_int8/calibration.safetensors"),
-        ("mobilevit", "mvit_xs_64_f16", "mvit_xs_64_f16/io.safetensors"),
+        (
+            "mobilenetv2",
+            fixtures().join("mnv2_timm_w035_64x48_b2_f32/weights.safetensors"),
+            "mnv2_timm_w035_64x48_b2_f32/io.safetensors",
+        ),
+        (
+            "mobilenetv1_025",
+            fixtures().join("mnv1_timm_w025_96_f16/weights.safetensors"),
+            "q_mnv1_w025_96_int8/calibration.safetensors",
+        ),
+        ("mobilevit", fixtures().join("mvit_xs_64_f16/weights.safetensors"), "mvit_xs_64_f16/io.safetensors"),
+        ("lstm", temporal, "mnv2_timm_w035_64x48_b2_f32/io.safetensors"),
     ];
     assert_eq!(rows.len(), cases.len(), "{rows:?}");
-    for ((row, modes), (family, case, cal)) in rows.iter().zip(cases) {
+    for ((row, modes), (family, weights, cal)) in rows.iter().zip(cases) {
         assert!(row.contains(family), "row {row} vs {family}");
-        let w = s(&fixtures().join(case).join("weights.safetensors"));
+        let case = weights.file_stem().unwrap().to_string_lossy().to_string() + family;
+        let w = s(&weights);
         for mode in ["f16", "dynamic-int8", "int16x8", "int8"] {
             let q = d.join(format!("{case}_{mode}.safetensors"));
             let cal = s(&fixtures().join(cal));
@@ -979,4 +992,25 @@ fn hostile_use_of_every_command_is_one_line_and_writes_nothing() {
     }
     assert!(cases.len() >= 60, "{}", cases.len());
     println!("{} hostile uses, all clean:\n{}", cases.len(), report.join("\n"));
+}
+
+/// Writes the full state_dict of a temporal fixture (as `save_file(model.state_dict())`
+/// would): its backbone fixture's tensors under `backbone.` (classifier dropped) and the head.
+fn joined_temporal_weights(case: &str, out: &Path) {
+    let read = |p: PathBuf| std::fs::read(p).unwrap();
+    let head_bytes = read(fixtures().join(case).join("head.safetensors"));
+    let head = safetensors::SafeTensors::deserialize(&head_bytes).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&head_bytes).unwrap();
+    let mut meta = meta.metadata().clone().unwrap_or_default();
+    let backbone = meta.remove("backbone").expect("head names its backbone fixture");
+    let bb_bytes = read(fixtures().join(backbone).join("weights.safetensors"));
+    let bb = safetensors::SafeTensors::deserialize(&bb_bytes).unwrap();
+    let mut tensors: Vec<(String, safetensors::tensor::TensorView<'_>)> = bb
+        .tensors()
+        .into_iter()
+        .filter(|(n, _)| !n.starts_with("classifier.") && !n.starts_with("head.fc."))
+        .map(|(n, t)| (format!("backbone.{n}"), t))
+        .collect();
+    tensors.extend(head.tensors());
+    safetensors::serialize_to_file(tensors, Some(meta), out).unwrap();
 }
