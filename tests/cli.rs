@@ -1014,3 +1014,72 @@ fn joined_temporal_weights(case: &str, out: &Path) {
     tensors.extend(head.tensors());
     safetensors::serialize_to_file(tensors, Some(meta), out).unwrap();
 }
+
+/// `run` on a clip and `stream` over the same clip give PyTorch's logits (seq2one: the
+/// whole clip; stream: the prediction after every frame, PyTorch's prefix runs).
+#[test]
+fn run_and_stream_a_temporal_model_match_pytorch() {
+    let dir = tmpdir("temporal-run");
+    let case = "tmp_mnv2_w035_lstm_48x40_t5_b2";
+    let w = dir.join("w.safetensors");
+    joined_temporal_weights(case, &w);
+    let io = fixtures().join(case).join("io.safetensors");
+    let rel = |a: &[f32], r: &[f32]| {
+        let scale = r.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        a.iter().zip(r).fold(0.0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+    };
+    let y = dir.join("y.safetensors");
+    run_ok(&["run", "--weights", &s(&w), "--input", &s(&io), "--output", &s(&y)]);
+    let (shape, got) = read_f32(&y, "output");
+    let (wshape, want) = read_f32(&io, "output_seq2one");
+    assert_eq!(shape, wshape);
+    assert!(rel(&got, &want) <= 1e-4, "run: {}", rel(&got, &want));
+    let ys = dir.join("ys.safetensors");
+    run_ok(&["stream", "--weights", &s(&w), "--input", &s(&io), "--output", &s(&ys)]);
+    let (shape, got) = read_f32(&ys, "output");
+    let (wshape, want) = read_f32(&io, "output_seq2one_prefix");
+    assert_eq!(shape, wshape);
+    assert!(rel(&got, &want) <= 1e-4, "stream: {}", rel(&got, &want));
+    // info: per-frame MACs and the stream's state.
+    let out = run_ok(&["info", "--weights", &s(&w), "--json"]);
+    let v = json_of(&out);
+    assert_eq!(v["stream_window"], 5);
+    assert_eq!(v["stream_state_bytes"], 5 * 1280 * 4);
+    // A clip where an image is expected, and an image model asked to stream.
+    expect_error(
+        &[
+            "stream",
+            "--weights",
+            &s(&w),
+            "--input",
+            &s(&fixtures().join("mnv2_timm_w100_224_f16/io.safetensors")),
+            "--output",
+            &s(&dir.join("bad.safetensors")),
+        ],
+        "stream on images",
+    );
+    assert!(!dir.join("bad.safetensors").exists());
+    let img_w = fixtures().join("mnv2_timm_w100_224_f16/weights.safetensors");
+    let e = expect_error(
+        &["stream", "--weights", &s(&img_w), "--input", &s(&io), "--output", &s(&dir.join("b2.safetensors"))],
+        "image model",
+    );
+    assert!(e.contains("not a temporal model"), "{e}");
+}
+
+#[test]
+fn max_memory_refuses_a_size_before_allocating() {
+    let w = fixtures().join("mnv2_timm_w100_224_f16/weights.safetensors");
+    let e = expect_error(
+        &["bench", "--weights", &s(&w), "--runs", "1", "--warmup", "0", "--max-memory", "8M"],
+        "bench 8M",
+    );
+    assert!(e.contains("memory limit of 8 MiB"), "{e}");
+    let out = bin().args(["bench", "--weights", &s(&w), "--max-memory", "lots"]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "a usage error: {stderr}");
+    assert!(stderr.contains("not a memory size") && stderr.trim_end().lines().count() == 1, "{stderr}");
+    // info describes any size without allocating it.
+    let out = run_ok(&["info", "--weights", &s(&w), "--input-size", "20000", "--json"]);
+    assert!(json_of(&out)["arena_bytes"].as_u64().unwrap() > 50_000_000_000);
+}

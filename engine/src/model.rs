@@ -167,9 +167,24 @@ impl Model {
         self.graph.states.iter().map(|s| s.name.as_str()).collect()
     }
 
-    /// Builds the plan for an image input of `n` images of `h x w`.
+    /// Builds the plan for `n` inputs of `h x w`: images, or clips of one frame (a temporal
+    /// model's cost per frame), or sequences of one step.
     pub fn plan(&self, n: usize, h: usize, w: usize) -> Result<Plan, Error> {
-        Plan::new(&self.graph, n, h, w)
+        Plan::build(&self.graph, &self.input_shapes(n, 1, h, w), true)
+    }
+
+    /// Engine shapes of every graph input for a batch of `n`, `t` frames or steps, `h x w`.
+    pub fn input_shapes(&self, n: usize, t: usize, h: usize, w: usize) -> Vec<Shape> {
+        self.graph
+            .inputs
+            .iter()
+            .map(|i| match i.layout {
+                crate::shape::Layout::Nhwc => Shape::nhwc(n, h, w, i.channels),
+                crate::shape::Layout::Nthwc => Shape::nthwc(n, t, h, w, i.channels),
+                crate::shape::Layout::Ntc => Shape::ntc(n, t, i.channels),
+                crate::shape::Layout::Nc => Shape::nc(n, i.channels),
+            })
+            .collect()
     }
 
     /// A new session (own buffers) on this model.

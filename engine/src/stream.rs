@@ -33,6 +33,20 @@ pub struct StreamSpec {
     pub classes: usize,
 }
 
+impl StreamSpec {
+    /// Bytes a stream of `n` videos keeps between frames: the feature ring of a window head,
+    /// or the head's state slots (LSTM h and c) of a recurrent one.
+    pub fn state_bytes(&self, n: usize) -> Result<u64, Error> {
+        match self.window {
+            Some(w) => Ok((n * w * self.features * 4) as u64),
+            None => {
+                let shapes = [crate::shape::Shape::ntc(n, 1, self.features)];
+                Ok(4 * crate::plan::Plan::build(self.head.graph(), &shapes, false)?.state_len() as u64)
+            }
+        }
+    }
+}
+
 /// A stream on one video: push frames in order, read the prediction after each.
 pub struct Stream {
     spec: Arc<StreamSpec>,

@@ -48,6 +48,9 @@ pub struct BenchArgs {
     /// Run every layer on its own (no fused expand-depthwise-project blocks).
     #[arg(long)]
     no_fusion: bool,
+    /// Most memory for activations (e.g. 512M, 8G; plain numbers are MiB). Default 4G.
+    #[arg(long, value_parser = crate::cli::parse_memory)]
+    max_memory: Option<u64>,
 }
 
 /// Peak resident memory of this process in bytes (Linux `VmHWM`), if known.
@@ -92,8 +95,12 @@ pub fn run(a: &BenchArgs) -> Result<(), CliError> {
         }
     }
     let (h, w) = a.input_size.map_or(model.info().default_input, |s| (s, s));
-    let mut session =
-        model.session(SessionOptions { threads: a.threads, no_fusion: a.no_fusion, ..Default::default() })?;
+    let mut session = model.session(SessionOptions {
+        threads: a.threads,
+        no_fusion: a.no_fusion,
+        max_memory: a.max_memory.unwrap_or(0),
+        ..Default::default()
+    })?;
     let macs = session.prepare(1, h, w)?.macs();
     let arena_bytes = session.arena_bytes();
     let t_build = t1.elapsed();

@@ -99,6 +99,38 @@ pub struct ModelArgs {
     /// Instruction set cap for the kernels (scalar, wide, avx2, avx512); default: best available.
     #[arg(long)]
     pub isa: Option<String>,
+    /// Most memory for activations and state, e.g. 512M, 8G (plain numbers are MiB); a larger
+    /// input fails with a one-line error before anything is allocated. Default 4G.
+    #[arg(long, value_parser = parse_memory)]
+    pub max_memory: Option<u64>,
+}
+
+impl ModelArgs {
+    /// Session options of this command line.
+    pub fn session_options(&self) -> SessionOptions {
+        SessionOptions {
+            threads: self.threads,
+            max_memory: self.max_memory.unwrap_or(0),
+            ..Default::default()
+        }
+    }
+}
+
+/// `--max-memory`: a byte count with a K, M or G suffix (powers of 1024), plain numbers MiB.
+pub fn parse_memory(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let (num, mult) = match t.as_bytes().last() {
+        Some(b'K' | b'k') => (&t[..t.len() - 1], 1u64 << 10),
+        Some(b'M' | b'm') => (&t[..t.len() - 1], 1 << 20),
+        Some(b'G' | b'g') => (&t[..t.len() - 1], 1 << 30),
+        _ => (t, 1 << 20),
+    };
+    num.trim()
+        .parse::<u64>()
+        .ok()
+        .and_then(|v| v.checked_mul(mult))
+        .filter(|&v| v > 0)
+        .ok_or_else(|| format!("{s:?} is not a memory size (e.g. 512M, 8G)"))
 }
 
 #[derive(Subcommand)]
@@ -140,6 +172,30 @@ pub enum Command {
         /// recursively, in name order; other files skipped).
         #[arg(required = true)]
         images: Vec<PathBuf>,
+    },
+    /// Stream a temporal model frame by frame: the prediction after every frame. Either
+    /// --input/--output (tensor `input` [N, T, 3, H, W] to `output` [N, T, classes]) or
+    /// image files / one folder (name order), printed one line per frame.
+    Stream {
+        #[command(flatten)]
+        model: ModelArgs,
+        /// Input file holding tensor `input`, f32, [N, T, 3, H, W].
+        #[arg(long, requires = "output", conflicts_with = "frames")]
+        input: Option<PathBuf>,
+        /// Output file; tensor `output`, f32, [N, T, classes] logits. Written atomically.
+        #[arg(long, requires = "input")]
+        output: Option<PathBuf>,
+        /// Preprocessing of image frames (imagenet, keras, zero_one); default: the model's.
+        #[arg(long)]
+        preprocess: Option<String>,
+        /// Square size image frames are resized to; default: the model's.
+        #[arg(long)]
+        input_size: Option<usize>,
+        /// One JSON object per frame.
+        #[arg(long)]
+        json: bool,
+        /// Image frames in order, or one folder (read in name order).
+        frames: Vec<PathBuf>,
     },
     /// Describe a model: architecture, parameters, MACs, weight bytes, per-layer table.
     Info {
@@ -207,6 +263,14 @@ pub fn main(cli: Cli) -> Result<(), CliError> {
         Some(Command::Classify { model, preprocess, input_size, json, strict, images }) => {
             classify(&model, preprocess.as_deref(), input_size, json, strict, &images)
         }
+        Some(Command::Stream { model, input, output, preprocess, input_size, json, frames }) => stream(
+            &model,
+            input.as_deref().zip(output.as_deref()),
+            preprocess.as_deref(),
+            input_size,
+            json,
+            &frames,
+        ),
         Some(Command::Info { arch, weights, input_size, json }) => {
             info(arch.as_deref(), &weights, input_size, json)
         }
@@ -308,8 +372,7 @@ fn run(args: &ModelArgs, input: &Path, output: &Path, allow_non_finite: bool) ->
     let model = load_model(args)?;
     let x = read_input(input)?;
     let non_finite = if allow_non_finite { NonFinitePolicy::Propagate } else { NonFinitePolicy::Error };
-    let mut session =
-        model.session(SessionOptions { threads: args.threads, non_finite, ..Default::default() })?;
+    let mut session = model.session(SessionOptions { non_finite, ..args.session_options() })?;
     let y = session.run(&x).map_err(|e| in_file(input, e))?;
     let mut meta = BTreeMap::new();
     meta.insert("arch".to_string(), model.info().arch.clone());
@@ -394,7 +457,7 @@ fn classify(
     let (h, w) = input_size.map_or(model.info().default_input, |s| (s, s));
     let files = classify_inputs(images)?;
     let limits = ImageLimits::default();
-    let mut session = model.session(SessionOptions { threads: args.threads, ..Default::default() })?;
+    let mut session = model.session(args.session_options())?;
     session.prepare(1, h, w)?;
     let classes = &model.info().classes;
     let mut results = Vec::new();
@@ -450,6 +513,98 @@ fn classify(
     Ok(())
 }
 
+/// Frame `t` of every sequence of `[N, T, C, H, W]`, as `[N, C, H, W]`.
+fn clip_frame(x: &Tensor, t: usize) -> Result<Tensor, CliError> {
+    let s = x.shape();
+    let per = s[2] * s[3] * s[4];
+    let mut v = Vec::with_capacity(s[0] * per);
+    for b in 0..s[0] {
+        let start = (b * s[1] + t) * per;
+        v.extend_from_slice(&x.data()[start..start + per]);
+    }
+    Ok(Tensor::new(vec![s[0], s[2], s[3], s[4]], v)?)
+}
+
+fn stream(
+    args: &ModelArgs,
+    files: Option<(&Path, &Path)>,
+    preprocess: Option<&str>,
+    input_size: Option<usize>,
+    json: bool,
+    frames: &[PathBuf],
+) -> Result<(), CliError> {
+    if let Some((input, output)) = files {
+        check_output_path(output, &[input, &args.weights])?;
+    } else if frames.is_empty() {
+        return Err(CliError("stream: give --input and --output, or image frames (see --help)".into()));
+    }
+    let model = load_model(args)?;
+    let mut st = model.stream(args.session_options())?;
+    let classes = &model.info().classes;
+    let k = classes.len();
+    if let Some((input, output)) = files {
+        let x = read_input(input)?;
+        let s = x.shape().to_vec();
+        if s.len() != 5 || s[1] == 0 {
+            return Err(CliError(format!(
+                "{}: tensor `input` has shape {s:?}, expected [N, T, 3, H, W] with T >= 1",
+                input.display()
+            )));
+        }
+        let mut out = vec![0.0f32; s[0] * s[1] * k];
+        let mut progress = Progress::new("streaming", Some(s[1] as u64));
+        for t in 0..s[1] {
+            let y = st.push(&clip_frame(&x, t)?).map_err(|e| in_file(input, e))?;
+            for b in 0..s[0] {
+                out[(b * s[1] + t) * k..(b * s[1] + t + 1) * k]
+                    .copy_from_slice(&y.data()[b * k..(b + 1) * k]);
+            }
+            progress.tick();
+        }
+        drop(progress);
+        let mut meta = BTreeMap::new();
+        meta.insert("arch".to_string(), model.info().arch.clone());
+        meta.insert("classes".to_string(), classes.join(","));
+        weight_file::write_f32_atomic(output, &[("output", &[s[0], s[1], k], &out)], &meta)
+            .map_err(|e| in_file(output, e))?;
+        return Ok(());
+    }
+    let norm = match preprocess {
+        None => model.info().normalization,
+        Some(p) => Normalization::from_name(p)
+            .ok_or_else(|| CliError(format!("unknown --preprocess `{p}` (imagenet, keras, zero_one)")))?,
+    };
+    let (h, w) = input_size.map_or(model.info().default_input, |v| (v, v));
+    let files = classify_inputs(frames)?;
+    let limits = ImageLimits::default();
+    for (i, path) in files.iter().enumerate() {
+        let img = read_image(path, &limits)?;
+        let chw = image_input::preprocess(&img, h, w, norm).map_err(|e| in_file(path, e))?;
+        let x = Tensor::new(vec![1, 3, h, w], chw).map_err(|e| in_file(path, e))?;
+        let logits = st.push(&x).map_err(|e| in_file(path, e))?.into_data();
+        let mut probs = logits.clone();
+        stairnet_ops::f32::softmax::softmax_inplace(&mut probs);
+        let best = probs.iter().enumerate().fold(0, |b, (j, &p)| if p > probs[b] { j } else { b });
+        if json {
+            crate::outln!(
+                "{}",
+                json!({"frame": i, "image": path.display().to_string(), "class": classes[best], "index": best,
+                "probabilities": probs, "logits": logits})
+            );
+        } else {
+            let parts: Vec<String> = classes.iter().zip(&probs).map(|(c, v)| format!("{c}={v:.4}")).collect();
+            crate::outln!(
+                "{i:>5} {}: {} ({:.4})  {}",
+                path.display(),
+                classes[best],
+                probs[best],
+                parts.join(" ")
+            );
+        }
+    }
+    Ok(())
+}
+
 fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: bool) -> Result<(), CliError> {
     let file = read_weights(weights, "weights")?;
     let model = Arc::new(build_model(arch, weights, &file, &BuildOptions::default())?);
@@ -460,9 +615,10 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
     let attn_macs = model.plan(1, h, w)?.attention_macs();
     let format = format_label(&model, &file);
     let file_bytes: u64 = file.names().filter_map(|n| file.get(n)).map(|t| t.data.len() as u64).sum();
-    let mut session = model.session(SessionOptions { threads: 1, ..Default::default() })?;
-    session.prepare(1, h, w)?;
-    let arena = session.arena_bytes();
+    // The plan's sizes alone: nothing is allocated, so any size can be described.
+    let arena = model.session(SessionOptions { threads: 1, ..Default::default() })?.plan_memory(1, h, w)?;
+    let stream_state = model.stream_spec().map(|s| s.state_bytes(1)).transpose()?;
+    let window = model.stream_spec().map(|s| s.window);
     let packed = model.packed_weight_bytes();
     if json {
         let rows: Vec<_> = layers
@@ -478,7 +634,8 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
             json!({"arch": i.arch, "classes": i.classes, "params": i.params,
             "params_with_bn_stats": i.params + i.bn_running_stats, "macs": macs, "attention_macs": attn_macs, "input_size": [h, w],
             "weight_bytes_file": file_bytes, "weight_bytes_packed": packed, "format": format, "arena_bytes": arena,
-            "bn_eps": i.bn_eps, "preprocess": i.normalization.name(), "isa": model.isa().suffix(), "layers": rows})
+            "bn_eps": i.bn_eps, "preprocess": i.normalization.name(), "isa": model.isa().suffix(),
+            "stream_state_bytes": stream_state, "stream_window": window.flatten(), "layers": rows})
         );
         return Ok(());
     }
@@ -489,7 +646,8 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
         "  with BN stats   {} (Keras count: + running mean/var)",
         group(i.params + i.bn_running_stats)
     );
-    crate::outln!("MACs              {} at {h}x{w} (convolutions and linear layers)", group(macs));
+    let per = if stream_state.is_some() { " per frame" } else { "" };
+    crate::outln!("MACs              {}{per} at {h}x{w} (convolutions and linear layers)", group(macs));
     if attn_macs > 0 {
         crate::outln!("  attention       {} (q k^T and attention x v)", group(attn_macs));
     }
@@ -499,7 +657,14 @@ fn info(arch: Option<&str>, weights: &Path, input_size: Option<usize>, json: boo
         group(file_bytes),
         group(packed as u64)
     );
-    crate::outln!("activation arena  {} bytes at {h}x{w} batch 1", group(arena as u64));
+    crate::outln!("activation arena  {} bytes at {h}x{w} batch 1", group(arena));
+    if let Some(b) = stream_state {
+        let how = match window.flatten() {
+            Some(w) => format!("the features of the last {w} frames"),
+            None => "the LSTM state".to_string(),
+        };
+        crate::outln!("stream state      {} bytes per stream ({how})", group(b));
+    }
     crate::outln!("batch-norm eps    {}", i.bn_eps);
     crate::outln!("preprocess        {}", i.normalization.name());
     crate::outln!("kernels           {}", model.isa().suffix());

@@ -175,10 +175,11 @@ impl Session {
     }
 
     /// Builds (or keeps) the plan for an image input of `n` images of `h x w` (the API
-    /// takes them NCHW `[n, c, h, w]`) and sizes the arena.
+    /// takes them NCHW `[n, c, h, w]`; clips of one frame for a temporal model) and sizes the
+    /// arena.
     pub fn prepare(&mut self, n: usize, h: usize, w: usize) -> Result<&Plan, Error> {
-        let c = self.model.graph().input_channels();
-        self.prepare_shapes(&[Shape::nhwc(n, h, w, c)])
+        let shapes = self.model.input_shapes(n, 1, h, w);
+        self.prepare_shapes(&shapes)
     }
 
     /// Builds (or keeps) the plan for inputs of engine shapes `shapes` (graph input order),
@@ -217,8 +218,8 @@ impl Session {
     /// images of `h x w`, from the plan alone: nothing is allocated, and no memory limit
     /// applies (for reports such as `stairnet info`).
     pub fn plan_memory(&mut self, n: usize, h: usize, w: usize) -> Result<u64, Error> {
-        let c = self.model.graph().input_channels();
-        self.cache_plan(&[Shape::nhwc(n, h, w, c)])?;
+        let shapes = self.model.input_shapes(n, 1, h, w);
+        self.cache_plan(&shapes)?;
         let Some((_, plan)) = self.plans.last() else {
             return Err(Error::internal("plan cache empty after insert"));
         };
