@@ -186,6 +186,23 @@ impl<'f> Reader<'f> {
     }
 }
 
+/// The integer clamp of `act` for layer `name` ([`activation_range`]), or the error that the
+/// integer kernels have no form of a non-clamp activation (SiLU, GELU, ...): refused when the
+/// integer program is compiled rather than run as a wrong clamp.
+fn integer_activation(
+    name: &str,
+    act: stairnet_ops::Activation,
+    q: QuantParams,
+    lo: i32,
+    hi: i32,
+    format: QFormat,
+) -> Result<(i32, i32), Error> {
+    activation_range(act, q, lo, hi).ok_or_else(|| Error::InvalidConfig {
+        key: name.to_string(),
+        reason: format!("activation {act:?} has no {} kernel (only None, ReLU and ReLU6 do)", format.name()),
+    })
+}
+
 /// Compiles the integer program of `file` (format `format`, integer) over `graph`, packing
 /// weights for `isa`.
 ///
@@ -245,7 +262,7 @@ pub fn compile(
                 match (layer, x, conv_out, out) {
                     (Some((w, scales, bias)), Some(x), Some(co), Some(out)) => {
                         let weight_len = shape.iter().product();
-                        let (amin, amax) = activation_range(c.act, co, lo, hi);
+                        let (amin, amax) = integer_activation(&node.name, c.act, co, lo, hi, format)?;
                         let real: Vec<f64> =
                             scales.iter().map(|&s| x.scale as f64 * s as f64 / co.scale as f64).collect();
                         let requant = Requant::new(&real, co.zero_point, amin, amax, rounding);
@@ -294,7 +311,7 @@ pub fn compile(
                 match (layer, x, out) {
                     (Some((w, scales, bias)), Some(x), Some(out)) => {
                         let weight_len = d.m * d.k;
-                        let (amin, amax) = activation_range(d.act, out, lo, hi);
+                        let (amin, amax) = integer_activation(&node.name, d.act, out, lo, hi, format)?;
                         let real: Vec<f64> =
                             scales.iter().map(|&s| x.scale as f64 * s as f64 / out.scale as f64).collect();
                         let requant = Requant::new(&real, out.zero_point, amin, amax, rounding);

@@ -345,13 +345,15 @@ impl AddParams {
 
 /// Activation clamp bounds in the quantized domain (§2.4) for an output with `q`, over the
 /// integer range `[lo, hi]`: ReLU clamps below at `zp`, ReLU6 also above at `zp + round(6 /
-/// scale)`.
-pub fn activation_range(act: crate::Activation, q: QuantParams, lo: i32, hi: i32) -> (i32, i32) {
+/// scale)`. `None` for the activations that are not a clamp ([`crate::Activation::is_clamp`]):
+/// the integer kernels have no form of them.
+pub fn activation_range(act: crate::Activation, q: QuantParams, lo: i32, hi: i32) -> Option<(i32, i32)> {
     let six = q.zero_point as i64 + round_half_away(6.0 / q.scale as f64) as i64;
     match act {
-        crate::Activation::None => (lo, hi),
-        crate::Activation::Relu => (q.zero_point.max(lo), hi),
-        crate::Activation::Relu6 => (q.zero_point.max(lo), six.clamp(lo as i64, hi as i64) as i32),
+        crate::Activation::None => Some((lo, hi)),
+        crate::Activation::Relu => Some((q.zero_point.max(lo), hi)),
+        crate::Activation::Relu6 => Some((q.zero_point.max(lo), six.clamp(lo as i64, hi as i64) as i32)),
+        _ => None,
     }
 }
 

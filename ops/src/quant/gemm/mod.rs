@@ -278,7 +278,9 @@ pub struct HybridEpilogue<'a> {
     pub bias: &'a [f32],
     /// Float matrix added after the bias, with its row stride, or none.
     pub residual: Option<(&'a [f32], usize)>,
-    /// Activation applied last ([`Activation::apply`] semantics).
+    /// Activation applied last ([`Activation::apply`] semantics); a clamp
+    /// ([`Activation::is_clamp`]): callers apply the others afterwards
+    /// ([`crate::f32::act::apply_inplace_isa`]).
     pub act: Activation,
 }
 
@@ -340,6 +342,7 @@ pub fn qgemm_f32(
     check_rows("c", c.len(), m, ldc, n);
     assert!(ep.w_scale.len() >= n, "qgemm_f32: w_scale too short");
     assert!(ep.bias.len() >= n, "qgemm_f32: bias too short");
+    assert!(ep.act.is_clamp(), "qgemm_f32: {:?} is not a clamp activation", ep.act);
     if let Some((r, ld)) = ep.residual {
         check_rows("residual", r.len(), m, ld, n);
     }
