@@ -1,5 +1,6 @@
 //! float32 kernels, NHWC activations.
 
+pub mod act;
 pub mod attention;
 pub mod conv;
 pub mod dwconv;

@@ -30,7 +30,7 @@ pub fn silu(x: f32) -> f32 {
 /// `exp(x)` with range reduction and a degree-6 polynomial (about 1 ulp), `x` clamped to
 /// `[-87, 88]`; vectorisable.
 #[inline(always)]
-fn exp_poly(x: f32) -> f32 {
+pub(crate) fn exp_poly(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;

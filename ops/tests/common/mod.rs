@@ -2,7 +2,7 @@
 //! and the host-feature check that stops a detection bug from silently skipping variants.
 #![allow(dead_code)]
 
-use stairnet_ops::Isa;
+use stairnet_ops::{Activation, Isa};
 
 /// xorshift64*: deterministic values from a proptest-drawn seed, so that shrinking acts on the
 /// shape and the seed rather than on megabytes of floats.
@@ -105,5 +105,65 @@ pub fn assert_ran_all_supported(ran: &[&'static str], all: &[(&'static str, Isa)
         if *isa <= Isa::detect() {
             assert!(ran.contains(name), "{name} is supported by this CPU but was not run");
         }
+    }
+}
+
+/// How far the activation of a SIMD level may be from [`Activation::apply`] at `x` (`want =
+/// act.apply(x)`); `0.0` where it must give the reference's bits (the clamps and hard-*, which
+/// are the same `f32` operations at every level). Measured by `ops/tests/act.rs` over its dense
+/// sweep (AVX2 and `wide`; AVX-512 runs the same operations but SiLU's), these bounds are
+/// about 1.3x the worst case seen:
+///
+/// - SiLU: 4 eps relative (the bound of `stairnet_ops::f32::silu`), `1e-35` absolute; at `x <
+///   -88` the `Wide` SiLU gives `x / (1 + e^88)` (`|x| * 6.1e-39`, a pre-existing trait of
+///   `silu_wide` kept for bit-identical outputs) and AVX2 / AVX-512 `-5.3e-37`;
+/// - Sigmoid: 3 eps relative (measured 1.7), `1e-38` absolute (measured `6.1e-39` at `x < -87`);
+/// - Tanh: 2 eps relative (measured 1.0);
+/// - GELU: 12 eps relative for `x >= -3` (measured 9.5), 160 eps below (measured 121: the
+///   rounding of `z²` in `exp(-z²)`, on values under `0.004`), `2e-35` absolute;
+/// - tanh GELU: 10 eps for `x >= -3` (measured 7.4), 128 eps below (measured 89), `1e-35`
+///   absolute.
+pub fn act_tolerance(act: Activation, x: f32, want: f32) -> f64 {
+    let eps = f32::EPSILON as f64;
+    let r = want.abs() as f64;
+    match act {
+        Activation::Silu => {
+            (4.0 * eps * r).max(1e-35).max(if x < -88.0 { x.abs() as f64 * 6.1e-39 } else { 0.0 })
+        }
+        Activation::Sigmoid => (3.0 * eps * r).max(1e-38),
+        Activation::Tanh => 2.0 * eps * r,
+        Activation::Gelu => (if x >= -3.0 { 12.0 } else { 160.0 } * eps * r).max(2e-35),
+        Activation::GeluTanh => (if x >= -3.0 { 10.0 } else { 128.0 } * eps * r).max(1e-35),
+        _ => 0.0,
+    }
+}
+
+/// The largest slope `|act'(x)|` of an activation (how much it can magnify an error of its
+/// input): 1.5 for hard-swish (at `x = 3`), 1.13 for the GELUs, 1.1 for SiLU.
+pub fn act_slope(act: Activation) -> f64 {
+    match act {
+        Activation::HardSwish => 1.5,
+        Activation::Gelu | Activation::GeluTanh => 1.13,
+        Activation::Silu => 1.1,
+        Activation::HardSigmoid | Activation::HardSigmoidTf => 0.17,
+        Activation::Sigmoid => 0.25,
+        _ => 1.0,
+    }
+}
+
+/// A bound on how far [`Activation::apply`] itself is from the exact function at `x` (`want =
+/// act.apply(x)`), from its roundings (see `stairnet_ops::act`): a kernel's output and the
+/// reference's, computed from inputs a little apart, can each be that far from the exact
+/// values, on top of the slope times the inputs' distance. Hard-sigmoid rounds `x + 3` (half
+/// an ulp of `|x| + 3`, scaled by `1/6`), hard-swish also its product with `x`.
+pub fn act_rounding(act: Activation, x: f32, want: f32) -> f64 {
+    let eps = f32::EPSILON as f64;
+    let (x, w) = (x.abs() as f64, want.abs() as f64);
+    match act {
+        Activation::None | Activation::Relu | Activation::Relu6 => 0.0,
+        Activation::HardSigmoid | Activation::HardSigmoidTf => 0.5 * eps * (x + 3.0) * 0.17 + eps * w,
+        Activation::HardSwish => 0.5 * eps * (x + 3.0) * x * 0.17 + 1.5 * eps * w,
+        Activation::Silu => 2.0 * eps * w + 1e-38,
+        _ => eps * w + 1e-38,
     }
 }
