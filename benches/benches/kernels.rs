@@ -72,7 +72,7 @@ fn bench_gemm(c: &mut Criterion) {
         g.throughput(Throughput::Elements((m * k * n) as u64));
         for v in gemm::VARIANTS {
             let Some(pb) = PackedB::pack_variant(v, k, n, &b) else { continue };
-            let epi = Epilogue { bias: Some(&bias), residual: None, act: Activation::Relu6, silu: false };
+            let epi = Epilogue { bias: Some(&bias), residual: None, act: Activation::Relu6, scale: None };
             let id = BenchmarkId::new(label(v.name, v.isa), format!("m{m}_k{k}_n{n}"));
             g.bench_function(id, |bch| bch.iter(|| gemm::gemm(m, black_box(&a), k, &pb, &mut out, n, &epi)));
         }
@@ -122,7 +122,16 @@ fn bench_dwconv(c: &mut Criterion) {
             let id = BenchmarkId::new(label(v.name, v.isa), format!("h{h}_c{ch}_k{k}_s{stride}"));
             g.bench_function(id, |bch| {
                 bch.iter(|| {
-                    dwconv::dwconv(&s, black_box(&input), &pw, &bias, Activation::Relu6, &mut out, 0..s.oh)
+                    dwconv::dwconv(
+                        &s,
+                        black_box(&input),
+                        &pw,
+                        &bias,
+                        Activation::Relu6,
+                        None,
+                        &mut out,
+                        0..s.oh,
+                    )
                 })
             });
         }

@@ -69,6 +69,7 @@ fn bench_dwconv(cr: &mut Criterion) {
                     &pw,
                     &fb,
                     Activation::Relu6,
+                    None,
                     &mut fout,
                     0..s.oh,
                 )

@@ -8,8 +8,12 @@
 
 mod common;
 
-use common::{assert_detection_matches_cpu, assert_ran_all_supported, close, tolerance, Rng};
+use common::{
+    act_rounding, act_slope, act_tolerance, assert_detection_matches_cpu, assert_ran_all_supported, close,
+    tolerance, Rng,
+};
 use proptest::prelude::*;
+use stairnet_ops::f32::act::apply_inplace_isa;
 use stairnet_ops::f32::conv::{choose, conv2d, im2col, scalar, ConvShape, PackedConv, VARIANTS};
 use stairnet_ops::pad::conv_out_len;
 use stairnet_ops::{Activation, Isa, Pad4};
@@ -66,7 +70,11 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
     let reference = PackedConv::pack(Isa::Scalar, s.cout, cin_g, s.kh, s.kw, &wt);
     let mut want = vec![f32::NAN; len];
     scalar::conv2d(s, &input, &reference, &bias, c.act, &mut want, rows.clone());
-    // Tolerance of every output element (the same for all variants).
+    // The reference's activation inputs (for the activation's tolerance).
+    let mut pre = vec![f32::NAN; len];
+    scalar::conv2d(s, &input, &reference, &bias, Activation::None, &mut pre, rows.clone());
+    // Tolerance of every output element (the same for all variants): the sum's through the
+    // activation's slope, plus the activation's own (at the low end of the input's error bar).
     let mut tols = Vec::with_capacity(len);
     for oy in rows.clone() {
         for ox in 0..s.ow {
@@ -89,7 +97,14 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                         }
                     }
                 }
-                tols.push(tolerance(terms, abs));
+                let t = tolerance(terms, abs);
+                let x = pre[tols.len()];
+                let y = c.act.apply(x);
+                tols.push(
+                    act_slope(c.act) * t
+                        + act_tolerance(c.act, x - t as f32, y)
+                        + 2.0 * act_rounding(c.act, x, y),
+                );
             }
         }
     }
@@ -127,12 +142,25 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
         if got[..len].iter().zip(&chunked).any(|(x, y)| x.to_bits() != y.to_bits()) {
             return Err(format!("{}: row chunking changed the result of {c:?}", v.name));
         }
+        // A non-clamp activation gives the bits of the clamp stage, then the activation pass of
+        // the level the weights were packed for (fused in the im2col GEMM or not).
+        if !c.act.is_clamp() {
+            let mut plain = vec![f32::NAN; len];
+            conv2d(s, &input, &pw, &bias, Activation::None, &mut plain, rows.clone());
+            apply_inplace_isa(v.isa, c.act, &mut plain);
+            if got[..len].iter().zip(&plain).any(|(x, y)| x.to_bits() != y.to_bits()) {
+                return Err(format!("{}: the activation differs from its separate pass in {c:?}", v.name));
+            }
+        }
     }
     Ok(ran)
 }
 
 fn act() -> impl Strategy<Value = Activation> {
-    prop_oneof![Just(Activation::None), Just(Activation::Relu), Just(Activation::Relu6)]
+    prop_oneof![
+        3 => prop_oneof![Just(Activation::None), Just(Activation::Relu), Just(Activation::Relu6)],
+        2 => (0..Activation::ALL.len()).prop_map(|i| Activation::ALL[i]),
+    ]
 }
 
 fn case() -> impl Strategy<Value = Case> {
@@ -284,6 +312,8 @@ fn conv_im2col_several_bands() {
         assert!(im2col::BAND_VALUES / (s.ow * 9 * cin) < s.oh);
         check(&Case { s, rows: (0, s.oh), act: Activation::Relu6, seed: (h * w) as u64 }).unwrap();
         check(&Case { s, rows: (1, s.oh - 1), act: Activation::None, seed: cin as u64 }).unwrap();
+        // MobileViT's SiLU 3x3 layers (im2col with the activation in the GEMM epilogue).
+        check(&Case { s, rows: (0, s.oh), act: Activation::Silu, seed: cin as u64 }).unwrap();
     }
 }
 

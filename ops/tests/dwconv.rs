@@ -3,10 +3,13 @@
 
 mod common;
 
-use common::{assert_detection_matches_cpu, assert_ran_all_supported, close, tolerance, Rng};
+use common::{
+    act_rounding, act_slope, act_tolerance, assert_detection_matches_cpu, assert_ran_all_supported, close,
+    tolerance, Rng,
+};
 use proptest::prelude::*;
-use stairnet_ops::f32::dwconv::{dwconv_silu, scalar, DwShape, PackedDw, VARIANTS};
-use stairnet_ops::f32::silu::silu_inplace_isa;
+use stairnet_ops::f32::act::apply_inplace_isa;
+use stairnet_ops::f32::dwconv::{dwconv, scalar, DwShape, PackedDw, VARIANTS};
 use stairnet_ops::pad::conv_out_len;
 use stairnet_ops::{Activation, Isa, Pad4};
 
@@ -16,8 +19,8 @@ struct Case {
     /// Requested output rows (`start..end` within `0..oh`).
     rows: (usize, usize),
     act: Activation,
-    /// SiLU after the activation.
-    silu: bool,
+    /// The per-channel multiplier.
+    scale: bool,
     seed: u64,
 }
 
@@ -27,17 +30,22 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
     let input = rng.values(s.h * s.w * s.c);
     let wt = rng.values(s.c * s.kh * s.kw);
     let bias = rng.values(s.c);
+    let mult = rng.values(s.c);
+    let scale = c.scale.then_some(&mult[..]);
     let rows = c.rows.0..c.rows.1;
     let len = rows.len() * s.ow * s.c;
     let reference = PackedDw::pack(Isa::Scalar, s.c, s.kh, s.kw, &wt);
     let mut want = vec![f32::NAN; len];
-    scalar::dwconv_silu(s, &input, &reference, &bias, c.act, c.silu, &mut want, rows.clone());
+    scalar::dwconv(s, &input, &reference, &bias, c.act, scale, &mut want, rows.clone());
+    // The reference's activation inputs (for the activation's tolerance).
+    let mut pre = vec![f32::NAN; len];
+    scalar::dwconv(s, &input, &reference, &bias, Activation::None, None, &mut pre, rows.clone());
     let mut ran = Vec::new();
     for v in VARIANTS {
         let Some(pw) = PackedDw::pack_variant(v, s.c, s.kh, s.kw, &wt) else { continue };
         ran.push(v.name);
         let mut got = vec![f32::NAN; len + 7];
-        dwconv_silu(s, &input, &pw, &bias, c.act, c.silu, &mut got, rows.clone());
+        dwconv(s, &input, &pw, &bias, c.act, scale, &mut got, rows.clone());
         if got[len..].iter().any(|x| !x.is_nan()) {
             return Err(format!("{}: wrote past the requested rows in {c:?}", v.name));
         }
@@ -59,12 +67,17 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                         }
                     }
                     let i = (ri * s.ow + ox) * s.c + ch;
-                    // SiLU's slope is within [-0.1, 1.1], and each level's SiLU is within 4 ulp
-                    // of the reference (see `stairnet_ops::f32::silu`).
-                    let tol = if c.silu {
-                        1.1 * tolerance(terms, abs) + 4.0 * f32::EPSILON as f64 * want[i].abs() as f64 + 1e-35
+                    // The sum's error through the activation's slope, plus the activation's own
+                    // error (at the low end of the input's error bar), times the multiplier,
+                    // plus its rounding.
+                    let t = tolerance(terms, abs);
+                    let at = act_tolerance(c.act, pre[i] - t as f32, c.act.apply(pre[i]))
+                        + 2.0 * act_rounding(c.act, pre[i], c.act.apply(pre[i]));
+                    let tol = if c.scale {
+                        (act_slope(c.act) * t + at) * mult[ch].abs() as f64
+                            + f32::EPSILON as f64 * want[i].abs() as f64
                     } else {
-                        tolerance(terms, abs)
+                        act_slope(c.act) * t + at
                     };
                     if !close(got[i], want[i], tol) {
                         return Err(format!(
@@ -81,19 +94,30 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
         while r0 < rows.end {
             let r1 = r0 + 1 + rng.below(rows.end - r0);
             let at = (r0 - rows.start) * s.ow * s.c;
-            dwconv_silu(s, &input, &pw, &bias, c.act, c.silu, &mut chunked[at..], r0..r1);
+            dwconv(s, &input, &pw, &bias, c.act, scale, &mut chunked[at..], r0..r1);
             r0 = r1;
         }
         if got[..len].iter().zip(&chunked).any(|(x, y)| x.to_bits() != y.to_bits()) {
             return Err(format!("{}: row chunking changed the result of {c:?}", v.name));
         }
-        // The fused SiLU gives the bits of a separate SiLU pass at the variant's level.
-        if c.silu {
+        // The fused activation and multiplier give the bits of the clamp stage fused, then a
+        // separate activation pass at the variant's level, then the multiplication.
+        if !c.act.is_clamp() || c.scale {
             let mut plain = vec![f32::NAN; len];
-            dwconv_silu(s, &input, &pw, &bias, c.act, false, &mut plain, rows.clone());
-            silu_inplace_isa(v.isa, &mut plain);
+            dwconv(s, &input, &pw, &bias, c.act.clamp_stage(), None, &mut plain, rows.clone());
+            if !c.act.is_clamp() {
+                apply_inplace_isa(v.isa, c.act, &mut plain);
+            }
+            if c.scale {
+                for px in plain.chunks_mut(s.c) {
+                    px.iter_mut().zip(&mult).for_each(|(y, m)| *y *= m);
+                }
+            }
             if got[..len].iter().zip(&plain).any(|(x, y)| x.to_bits() != y.to_bits()) {
-                return Err(format!("{}: fused SiLU differs from the SiLU pass in {c:?}", v.name));
+                return Err(format!(
+                    "{}: the fused epilogue differs from the separate passes in {c:?}",
+                    v.name
+                ));
             }
         }
     }
@@ -160,11 +184,14 @@ fn case() -> impl Strategy<Value = Case> {
                 any::<u64>(),
             )
         })
-        .prop_map(|(s, rows, act, silu, seed)| Case { s, rows, act, silu, seed })
+        .prop_map(|(s, rows, act, scale, seed)| Case { s, rows, act, scale, seed })
 }
 
 fn act() -> impl Strategy<Value = Activation> {
-    prop_oneof![Just(Activation::None), Just(Activation::Relu), Just(Activation::Relu6)]
+    prop_oneof![
+        3 => prop_oneof![Just(Activation::None), Just(Activation::Relu), Just(Activation::Relu6)],
+        3 => (0..Activation::ALL.len()).prop_map(|i| Activation::ALL[i]),
+    ]
 }
 
 proptest! {
@@ -192,11 +219,14 @@ fn dwconv_all_supported_variants_exercised() {
         s: shape(9, 7, 17, 3, 2, Pad4::same(1)),
         rows: (1, 5),
         act: Activation::Relu6,
-        silu: false,
+        scale: false,
         seed: 5,
     };
     let ran = check(&c).unwrap();
-    check(&Case { act: Activation::None, silu: true, ..c.clone() }).unwrap();
+    for act in Activation::ALL {
+        check(&Case { act, ..c.clone() }).unwrap();
+    }
+    check(&Case { act: Activation::Gelu, scale: true, ..c.clone() }).unwrap();
     eprintln!("dwconv variants exercised on this host ({:?}): {ran:?}", Isa::detect());
     let all: Vec<_> = VARIANTS.iter().map(|v| (v.name, v.isa)).collect();
     assert_ran_all_supported(&ran, &all);
@@ -218,16 +248,17 @@ fn dwconv_mobilenet_like_shapes() {
         (17, 192, 3, 2, Pad4::same(1)),
     ] {
         let s = shape(h, h, c, k, stride, pad);
-        let c = Case { s, rows: (s.oh / 3, s.oh), act: Activation::Relu6, silu: false, seed: h as u64 };
+        let c = Case { s, rows: (s.oh / 3, s.oh), act: Activation::Relu6, scale: false, seed: h as u64 };
         check(&c).unwrap();
         check_avx2_fma_chain(&c).unwrap();
-        check(&Case { act: Activation::None, silu: true, ..c }).unwrap();
+        check(&Case { act: Activation::Silu, ..c.clone() }).unwrap();
+        check(&Case { act: Activation::HardSwish, scale: true, ..c }).unwrap();
     }
 }
 
 /// The AVX2 variant's documented chain, in scalar f32: from the bias, `acc = fma(x, w, acc)`
 /// over the in-bounds taps in `(ky, kx)` order, then `act(acc)`; the variant must give these
-/// bits exactly (no SiLU), whichever block, border or channel-pair path computes a pixel.
+/// bits exactly (a non-clamp activation as the AVX2 pass on them), whichever block, border or channel-pair path computes a pixel.
 fn check_avx2_fma_chain(c: &Case) -> Result<(), String> {
     let Some(v) = VARIANTS.iter().find(|v| v.name == "f32_dwconv_c8_avx2") else { return Ok(()) };
     let s = &c.s;
@@ -238,7 +269,7 @@ fn check_avx2_fma_chain(c: &Case) -> Result<(), String> {
     let Some(pw) = PackedDw::pack_variant(v, s.c, s.kh, s.kw, &wt) else { return Ok(()) };
     let rows = c.rows.0..c.rows.1;
     let mut got = vec![f32::NAN; rows.len() * s.ow * s.c];
-    dwconv_silu(s, &input, &pw, &bias, c.act, false, &mut got, rows.clone());
+    dwconv(s, &input, &pw, &bias, c.act, None, &mut got, rows.clone());
     for (ri, oy) in rows.enumerate() {
         for ox in 0..s.ow {
             for ch in 0..s.c {
@@ -253,7 +284,12 @@ fn check_avx2_fma_chain(c: &Case) -> Result<(), String> {
                         }
                     }
                 }
-                let want = c.act.apply(acc);
+                // The clamp stage in the chain; any other activation as the level's pass.
+                let mut want = [c.act.clamp_stage().apply(acc)];
+                if !c.act.is_clamp() {
+                    apply_inplace_isa(v.isa, c.act, &mut want);
+                }
+                let want = want[0];
                 let g = got[(ri * s.ow + ox) * s.c + ch];
                 if g.to_bits() != want.to_bits() {
                     return Err(format!("avx2 (oy {oy}, ox {ox}, ch {ch}): got {g} want {want} in {c:?}"));
@@ -294,9 +330,9 @@ fn dwconv_width_sweep() {
                     };
                     let s = DwShape { h: 5, w, c, kh: k, kw: k, sh: stride, sw: stride, pad, oh, ow };
                     seed += 1;
-                    let silu = seed % 3 == 0;
-                    let act = if seed % 2 == 0 { Activation::Relu6 } else { Activation::None };
-                    let case = Case { s, rows: (0, oh), act, silu, seed };
+                    let scale = seed % 5 == 0;
+                    let act = Activation::ALL[seed as usize % Activation::ALL.len()];
+                    let case = Case { s, rows: (0, oh), act, scale, seed };
                     check(&case).unwrap();
                     check_avx2_fma_chain(&case).unwrap();
                 }

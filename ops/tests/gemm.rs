@@ -2,10 +2,13 @@
 
 mod common;
 
-use common::{assert_detection_matches_cpu, assert_ran_all_supported, close, tolerance, Rng};
+use common::{
+    act_rounding, act_slope, act_tolerance, assert_detection_matches_cpu, assert_ran_all_supported, close,
+    tolerance, Rng,
+};
 use proptest::prelude::*;
+use stairnet_ops::f32::act::apply_inplace_isa;
 use stairnet_ops::f32::gemm::{gemm, scalar, Epilogue, GemmSplit, PackedB, VARIANTS};
-use stairnet_ops::f32::silu::silu_inplace_isa;
 use stairnet_ops::{Activation, Isa};
 
 /// One drawn problem.
@@ -20,8 +23,8 @@ struct Case {
     bias: bool,
     residual: bool,
     act: Activation,
-    /// SiLU after the activation.
-    silu: bool,
+    /// The per-column multiplier.
+    scale: bool,
     seed: u64,
 }
 
@@ -30,6 +33,7 @@ struct Data {
     b: Vec<f32>,
     bias: Vec<f32>,
     res: Vec<f32>,
+    scale: Vec<f32>,
     lda: usize,
     ldc: usize,
 }
@@ -43,6 +47,7 @@ fn data(c: &Case) -> Data {
         b: rng.values(c.k * c.n),
         bias: rng.values(c.n),
         res: rng.values(c.m * ldc),
+        scale: rng.values(c.n),
         lda,
         ldc,
     }
@@ -53,7 +58,7 @@ fn epi<'a>(c: &Case, d: &'a Data) -> Epilogue<'a> {
         bias: c.bias.then_some(&d.bias[..]),
         residual: c.residual.then_some((&d.res[..], d.ldc)),
         act: c.act,
-        silu: c.silu,
+        scale: c.scale.then_some(&d.scale[..]),
     }
 }
 
@@ -65,6 +70,17 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
     let reference = PackedB::pack(Isa::Scalar, c.k, c.n, &d.b);
     let mut want = vec![f32::NAN; c.m * d.ldc];
     scalar::gemm(c.m, &d.a, d.lda, &reference, &mut want, d.ldc, &e);
+    // The reference's activation inputs (for the activation's tolerance).
+    let mut pre = vec![f32::NAN; c.m * d.ldc];
+    scalar::gemm(
+        c.m,
+        &d.a,
+        d.lda,
+        &reference,
+        &mut pre,
+        d.ldc,
+        &Epilogue { act: Activation::None, scale: None, ..e },
+    );
     let mut ran = Vec::new();
     for v in VARIANTS {
         let Some(pb) = PackedB::pack_variant(v, c.k, c.n, &d.b) else { continue };
@@ -89,13 +105,17 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                     s += d.res[i * d.ldc + j].abs() as f64;
                 }
                 let w = want[i * d.ldc + j];
-                // SiLU's slope is within [-0.1, 1.1], and each level's SiLU is within 4 ulp of
-                // the reference (see `stairnet_ops::f32::silu`).
-                let tol = if c.silu {
-                    1.1 * tolerance(c.k, s) + 4.0 * f32::EPSILON as f64 * w.abs() as f64 + 1e-35
-                } else {
-                    tolerance(c.k, s)
-                };
+                // The sum's error through the activation's slope, plus the activation's own
+                // error at the level (taken at the low end of the input's error bar, where the
+                // tolerances of act_tolerance are larger), times the multiplier, plus its
+                // rounding.
+                let t = tolerance(c.k, s);
+                let x = pre[i * d.ldc + j];
+                let m = if c.scale { d.scale[j].abs() as f64 } else { 1.0 };
+                let at = act_tolerance(c.act, x - t as f32, c.act.apply(x))
+                    + 2.0 * act_rounding(c.act, x, c.act.apply(x));
+                let tol = (act_slope(c.act) * t + at) * m
+                    + if c.scale { f32::EPSILON as f64 * w.abs() as f64 } else { 0.0 };
                 if !close(g, w, tol) {
                     return Err(format!("{}: ({i}, {j}) got {g} want {w} tol {tol} in {c:?}", v.name));
                 }
@@ -111,7 +131,7 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                 bias: e.bias,
                 residual: e.residual.map(|(r, ld)| (&r[i0 * ld..], ld)),
                 act: e.act,
-                silu: e.silu,
+                scale: e.scale,
             };
             gemm(rows, &d.a[i0 * d.lda..], d.lda, &pb, &mut chunked[i0 * d.ldc..], d.ldc, &e2);
             i0 += rows;
@@ -146,15 +166,26 @@ fn check(c: &Case) -> Result<Vec<&'static str>, String> {
                 return Err(format!("{}: a split into {parts} parts changed the result of {c:?}", v.name));
             }
         }
-        // The fused SiLU gives the bits of a separate SiLU pass at the variant's level.
-        if c.silu {
+        // The fused activation and multiplier give the bits of the clamp stage fused, then a
+        // separate activation pass at the variant's level, then the multiplication.
+        if !c.act.is_clamp() || c.scale {
             let mut plain = vec![f32::NAN; c.m * d.ldc];
-            gemm(c.m, &d.a, d.lda, &pb, &mut plain, d.ldc, &Epilogue { silu: false, ..e });
+            let e2 = Epilogue { act: c.act.clamp_stage(), scale: None, ..e };
+            gemm(c.m, &d.a, d.lda, &pb, &mut plain, d.ldc, &e2);
             for row in plain.chunks_mut(d.ldc) {
-                silu_inplace_isa(v.isa, &mut row[..c.n]);
+                let row = &mut row[..c.n];
+                if !c.act.is_clamp() {
+                    apply_inplace_isa(v.isa, c.act, row);
+                }
+                if c.scale {
+                    row.iter_mut().zip(&d.scale).for_each(|(y, s)| *y *= s);
+                }
             }
             if got.iter().zip(&plain).any(|(x, y)| x.to_bits() != y.to_bits()) {
-                return Err(format!("{}: fused SiLU differs from the SiLU pass in {c:?}", v.name));
+                return Err(format!(
+                    "{}: the fused epilogue differs from the separate passes in {c:?}",
+                    v.name
+                ));
             }
         }
     }
@@ -196,7 +227,10 @@ fn big_n() -> impl Strategy<Value = usize> {
 }
 
 fn act() -> impl Strategy<Value = Activation> {
-    prop_oneof![Just(Activation::None), Just(Activation::Relu), Just(Activation::Relu6)]
+    prop_oneof![
+        3 => prop_oneof![Just(Activation::None), Just(Activation::Relu), Just(Activation::Relu6)],
+        3 => (0..Activation::ALL.len()).prop_map(|i| Activation::ALL[i]),
+    ]
 }
 
 fn case() -> impl Strategy<Value = Case> {
@@ -213,7 +247,7 @@ fn case() -> impl Strategy<Value = Case> {
         any::<u64>(),
     )
         .prop_filter("keep one case under ~4M MACs", |t| t.0 * t.1 * t.2 <= 4_000_000)
-        .prop_map(|(m, k, n, pad_a, pad_c, bias, residual, act, silu, seed)| Case {
+        .prop_map(|(m, k, n, pad_a, pad_c, bias, residual, act, scale, seed)| Case {
             m,
             k,
             n,
@@ -222,7 +256,7 @@ fn case() -> impl Strategy<Value = Case> {
             bias,
             residual,
             act,
-            silu,
+            scale,
             seed,
         })
 }
@@ -254,7 +288,7 @@ fn gemm_all_supported_variants_exercised() {
         bias: true,
         residual: true,
         act: Activation::Relu6,
-        silu: false,
+        scale: false,
         seed: 7,
     };
     let ran = check(&c).unwrap();
@@ -274,7 +308,7 @@ fn gemm_k_zero_writes_bias_and_residual() {
             bias: true,
             residual: true,
             act: Activation::None,
-            silu: false,
+            scale: false,
             seed: 3,
         };
         check(&c).unwrap();
@@ -305,12 +339,15 @@ fn gemm_mobilenet_shapes() {
             bias: true,
             residual: n == 24,
             act: Activation::Relu6,
-            silu: false,
+            scale: false,
             seed: 11,
         };
         check(&c).unwrap();
-        // MobileViT's SiLU layers (no clamp).
-        check(&Case { act: Activation::None, silu: true, ..c }).unwrap();
+        // MobileViT's SiLU layers, every other activation, the multiplier.
+        for act in Activation::ALL {
+            check(&Case { act, ..c.clone() }).unwrap();
+        }
+        check(&Case { act: Activation::HardSwish, scale: true, ..c }).unwrap();
     }
 }
 
@@ -324,13 +361,14 @@ fn gemm_nan_and_inf_propagate() {
     a[k + 2] = f32::INFINITY;
     let b = vec![0.5f32; k * n];
     for v in VARIANTS.iter().filter(|v| v.is_supported()) {
-        for act in [Activation::None, Activation::Relu, Activation::Relu6] {
+        for act in Activation::ALL {
             let pb = PackedB::pack_variant(v, k, n, &b).unwrap();
             let mut c = vec![0.0; 2 * n];
-            gemm(2, &a, k, &pb, &mut c, n, &Epilogue { bias: None, residual: None, act, silu: false });
+            gemm(2, &a, k, &pb, &mut c, n, &Epilogue { bias: None, residual: None, act, scale: None });
             assert!(c[..n].iter().all(|x| x.is_nan()), "{} {act:?}", v.name);
-            let want = if act == Activation::Relu6 { 6.0 } else { f32::INFINITY };
-            assert!(c[n..].iter().all(|&x| x == want), "{} {act:?}", v.name);
+            // +inf through each activation as the reference maps it (hard-swish: inf * 6 / 6).
+            let want = act.apply(f32::INFINITY);
+            assert!(c[n..].iter().all(|&x| x == want), "{} {act:?}: {:?}", v.name, &c[n..n + 1]);
         }
     }
 }
@@ -347,7 +385,7 @@ fn gemm_accumulate_continues_the_chain_and_reads_overlapping_rows() {
     let a: Vec<f32> = (0..m).flat_map(|i| row[i * cin..i * cin + k].to_vec()).collect();
     let b = rng.values(k * n);
     let bias = rng.values(n);
-    let epi = Epilogue { bias: Some(&bias), residual: None, act: Activation::Relu6, silu: false };
+    let epi = Epilogue { bias: Some(&bias), residual: None, act: Activation::Relu6, scale: None };
     for v in VARIANTS.iter().filter(|v| v.is_supported()) {
         let whole = PackedB::pack_variant(v, k, n, &b).unwrap();
         let mut want = vec![0.0; m * n];

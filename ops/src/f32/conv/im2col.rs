@@ -1,6 +1,7 @@
 //! Dense convolution lowered to the f32 GEMM (`groups == 1`): im2col of a band of output rows
 //! into a thread-local scratch buffer, then [`gemm::gemm`] with the weights as a packed
-//! `[kh * kw * cin, cout]` matrix and the bias + activation epilogue fused.
+//! `[kh * kw * cin, cout]` matrix and the bias + activation epilogue fused (every
+//! [`Activation`], SiLU included, at the GEMM variant's level).
 //!
 //! Row `(oy, ox)` of the im2col matrix holds the `kh * kw * cin` input values under the kernel
 //! in `(ky, kx, ci)` order, zeros for taps in the padding; the weight matrix row
@@ -187,7 +188,7 @@ fn rows_in_place(
                             gemm::gemm_accumulate(s.ow, a, cin, bk, o, s.cout, &epi);
                         }
                     } else {
-                        let epi = Epilogue { bias: Some(&bias[..s.cout]), residual: None, act, silu: false };
+                        let epi = Epilogue { bias: Some(&bias[..s.cout]), residual: None, act, scale: None };
                         if ky == 0 {
                             gemm::gemm(s.ow, a, cin, bk, o, s.cout, &epi);
                         } else {
@@ -226,7 +227,7 @@ unsafe fn run(
         return;
     }
     let band = (BAND_VALUES / (s.ow * k).max(1)).clamp(1, rows.len());
-    let epi = Epilogue { bias: Some(&bias[..s.cout]), residual: None, act, silu: false };
+    let epi = Epilogue { bias: Some(&bias[..s.cout]), residual: None, act, scale: None };
     let out_row = s.ow * s.cout;
     with_scratch(band * s.ow * k, |buf| {
         let mut oy0 = rows.start;

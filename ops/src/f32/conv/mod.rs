@@ -182,6 +182,11 @@ pub struct PackedConv {
     /// The same matrix cut into its `kh` kernel rows, `[kw * cin_g, cout]` each (im2col
     /// variants only), for the stride-1 path that reads the input rows in place.
     gemm_rows: Vec<PackedB>,
+    /// The ISA level whose non-clamp activations [`conv2d`] applies after the direct kernels:
+    /// the cap given to [`PackedConv::pack`] (capped by the CPU), which can be above the
+    /// variant's (the AVX2 kernel serves `cout <= 16` under AVX-512), so that a convolution's
+    /// SiLU has the bits of the other layers' (and of the pass the engine ran before).
+    act_isa: Isa,
 }
 
 impl PackedConv {
@@ -193,8 +198,10 @@ impl PackedConv {
     /// If `w.len() != cout * cin_g * kh * kw` (a planner bug).
     pub fn pack(isa: Isa, cout: usize, cin_g: usize, kh: usize, kw: usize, w: &[f32]) -> PackedConv {
         let isa = isa.intersect(Isa::detect());
-        PackedConv::pack_variant(choose(isa, cout, cin_g * kh * kw), cout, cin_g, kh, kw, w)
-            .expect("the default variant is supported")
+        let mut p = PackedConv::pack_variant(choose(isa, cout, cin_g * kh * kw), cout, cin_g, kh, kw, w)
+            .expect("the default variant is supported");
+        p.act_isa = isa;
+        p
     }
 
     /// Packs for one given variant, or `None` when this CPU cannot run it (tests, benches).
@@ -232,7 +239,18 @@ impl PackedConv {
         } else {
             Vec::new()
         };
-        Some(PackedConv { cout, cin_g, kh, kw, isa: v.isa, data, variant: v, gemm, gemm_rows })
+        Some(PackedConv {
+            cout,
+            cin_g,
+            kh,
+            kw,
+            isa: v.isa,
+            data,
+            variant: v,
+            gemm,
+            gemm_rows,
+            act_isa: v.isa,
+        })
     }
 
     /// The variant whose layout this buffer holds.
@@ -311,6 +329,11 @@ fn interior_x(s: &ConvShape) -> (usize, usize) {
 /// Computes output rows `rows` of `act(conv(input) + bias)` into `out`
 /// (`rows.len() * ow * cout` values); `input` is one NHWC image.
 ///
+/// Clamp activations are applied in the kernels' registers. The others are fused into the
+/// GEMM epilogue on the im2col path (ungrouped), and otherwise applied by
+/// [`crate::f32::act::apply_inplace_isa`] at the level the weights were packed under, on the
+/// rows this call computed, right after the kernel.
+///
 /// # Panics
 /// On inconsistent lengths (planner bugs).
 pub fn conv2d(
@@ -341,10 +364,17 @@ pub fn conv2d(
         !v.is_im2col() || w.gemm.as_ref().is_some_and(|b| b.k == w.cin_g * w.kh * w.kw && b.n == w.cout),
         "conv2d: im2col weights without their GEMM matrix"
     );
+    let fused = act.is_clamp() || (v.is_im2col() && s.groups == 1);
+    let kernel_act = if fused { act } else { Activation::None };
+    let n = rows.len() * s.ow * s.cout;
     if s.groups > 1 {
-        return grouped(s, input, w, bias, act, out, rows);
+        grouped(s, input, w, bias, kernel_act, out, rows);
+    } else {
+        // SAFETY: the asserts above establish every precondition of ConvFn (groups == 1 here):
+        // shape and slices agree, the weights have v's layout and length, the CPU supports v.isa.
+        unsafe { (v.run)(s, input, w, bias, kernel_act, out, rows) }
     }
-    // SAFETY: the asserts above establish every precondition of ConvFn (groups == 1 here):
-    // shape and slices agree, the weights have v's layout and length, the CPU supports v.isa.
-    unsafe { (v.run)(s, input, w, bias, act, out, rows) }
+    if !fused {
+        crate::f32::act::apply_inplace_isa(w.act_isa, act, &mut out[..n]);
+    }
 }

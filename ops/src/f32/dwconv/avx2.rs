@@ -38,18 +38,18 @@ unsafe fn run(
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
     // SAFETY: forwarded preconditions; each arm's constants equal the shape's kh, kw, sw.
     unsafe {
         match (s.kh, s.kw, s.sw) {
-            (3, 3, 1) => body::<3, 3, 1, P3S1>(s, input, w, bias, act, silu, out, rows),
-            (3, 3, 2) => body::<3, 3, 2, P3S2>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 1) => body::<5, 5, 1, P5>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 2) => body::<5, 5, 2, P5>(s, input, w, bias, act, silu, out, rows),
-            _ => generic(s, input, w, bias, act, silu, out, rows),
+            (3, 3, 1) => body::<3, 3, 1, P3S1>(s, input, w, bias, act, scale, out, rows),
+            (3, 3, 2) => body::<3, 3, 2, P3S2>(s, input, w, bias, act, scale, out, rows),
+            (5, 5, 1) => body::<5, 5, 1, P5>(s, input, w, bias, act, scale, out, rows),
+            (5, 5, 2) => body::<5, 5, 2, P5>(s, input, w, bias, act, scale, out, rows),
+            _ => generic(s, input, w, bias, act, scale, out, rows),
         }
     }
 }
@@ -93,27 +93,6 @@ unsafe fn finish<const FULL: bool>(p: *mut f32, mask: __m256i, acc: __m256, lo: 
     unsafe { crate::f32::ymm::store::<FULL>(p, mask, y) }
 }
 
-/// SiLU in place on `n` pixels `stride` values apart from `p` (lanes of `mask`): one output row
-/// of one channel group, just stored and still in L1. Kept out of line: inlined, its constants
-/// crowd the registers of the pixel blocks (the GEMM tile spilled its accumulators that way).
-///
-/// # Safety
-/// The `n` pixels are valid for reading and writing the lanes set in `mask`; the CPU supports
-/// AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline(never)]
-unsafe fn silu_pixels<const FULL: bool>(p: *mut f32, stride: usize, n: usize, mask: __m256i) {
-    use crate::f32::ymm::{load, store};
-    for j in 0..n {
-        // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
-        unsafe {
-            let q = p.add(j * stride);
-            store::<FULL>(q, mask, crate::f32::silu::silu256(load::<FULL>(q, mask)));
-        }
-    }
-}
-
 /// The kernel body for a compile-time `KH x KW` kernel at horizontal stride `SW`, `P` pixels
 /// per block: output rows in chunks that fit L2, and within a chunk one channel group at a time
 /// over all its rows (the group's `KH` input rows stay in L1 from one output row to the next).
@@ -130,13 +109,14 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
     let c = s.c;
     let (ox_lo, ox_hi) = interior_x(s);
     let (lo, hi) = act.bounds();
+    let post = crate::f32::act::Post::new(act, scale);
     let row_bytes = (s.sh * s.w + s.ow) * c * 4;
     let chunk = (CHUNK_BYTES / row_bytes.max(1)).max(1);
     let mut r0 = rows.start;
@@ -172,14 +152,16 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize
                     lo: _mm256_set1_ps(lo),
                     hi: _mm256_set1_ps(hi),
                     ng,
+                    post: post.map(|p| p.act),
+                    scale: post.map_or(std::ptr::null(), |p| p.scale_at(ch)),
                 }
             };
             // SAFETY: forwarded preconditions; FULL only when the groups have eight channels.
             unsafe {
                 if n == L {
-                    group::<KH, KW, SW, P, true>(&g, r0..r1, silu);
+                    group::<KH, KW, SW, P, true>(&g, r0..r1);
                 } else {
-                    group::<KH, KW, SW, P, false>(&g, r0..r1, silu);
+                    group::<KH, KW, SW, P, false>(&g, r0..r1);
                 }
             }
             ch += ng * L;
@@ -212,6 +194,11 @@ struct Group {
     /// Groups walked together (1 or 2, the second `L` channels after the first): each block
     /// position computes both, so the second finds the input lines in L1.
     ng: usize,
+    /// The activation of the pass after the store of each row
+    /// ([`crate::f32::act::post_block256`]), if there is a pass.
+    post: Option<Activation>,
+    /// The multiplier of the group's first channel, or null.
+    scale: *const f32,
 }
 
 /// Output rows `rows` of one channel group: the interior columns of each row in unchecked
@@ -227,7 +214,6 @@ struct Group {
 unsafe fn group<const KH: usize, const KW: usize, const SW: usize, const P: usize, const FULL: bool>(
     g: &Group,
     rows: Range<usize>,
-    silu: bool,
 ) {
     for (ri, oy) in rows.enumerate() {
         let iy0 = (oy * g.sh) as isize - g.top as isize;
@@ -273,9 +259,17 @@ unsafe fn group<const KH: usize, const KW: usize, const SW: usize, const P: usiz
                 ox += step;
             }
             // One call per row and group (the call clobbers the registers).
-            if silu {
+            if let Some(act) = g.post {
                 for gi in 0..g.ng {
-                    silu_pixels::<FULL>(orow.add(gi * L), g.c, g.ow, g.mask);
+                    let sp = if g.scale.is_null() { g.scale } else { g.scale.add(gi * L) };
+                    crate::f32::act::post_block256::<1, FULL>(
+                        act,
+                        sp,
+                        orow.add(gi * L),
+                        g.c,
+                        g.ow,
+                        &[g.mask],
+                    );
                 }
             }
         }
@@ -435,13 +429,14 @@ unsafe fn generic(
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
     let (c, kh, kw) = (s.c, s.kh, s.kw);
     let (lo, hi) = act.bounds();
     let (lo, hi) = (_mm256_set1_ps(lo), _mm256_set1_ps(hi));
+    let post = crate::f32::act::Post::new(act, scale);
     let (ip, wp, bp, op) = (input.as_ptr(), w.data.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
     for (ri, oy) in rows.enumerate() {
         let iy0 = (oy * s.sh) as isize - s.pad.top as isize;
@@ -476,8 +471,9 @@ unsafe fn generic(
                     }
                     finish::<false>(op.add((ri * s.ow + ox) * c + ch), mask, acc, lo, hi);
                 }
-                if silu {
-                    silu_pixels::<false>(op.add(ri * s.ow * c + ch), c, s.ow, mask);
+                if let Some(p) = post {
+                    let o = op.add(ri * s.ow * c + ch);
+                    crate::f32::act::post_block256::<1, false>(p.act, p.scale_at(ch), o, c, s.ow, &[mask]);
                 }
             }
         }
@@ -494,7 +490,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize, const P: usize
     _: &PackedDw,
     _: &[f32],
     _: Activation,
-    _: bool,
+    _: Option<&[f32]>,
     _: &mut [f32],
     _: Range<usize>,
 ) {
@@ -511,7 +507,7 @@ unsafe fn generic(
     _: &PackedDw,
     _: &[f32],
     _: Activation,
-    _: bool,
+    _: Option<&[f32]>,
     _: &mut [f32],
     _: Range<usize>,
 ) {

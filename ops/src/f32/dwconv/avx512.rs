@@ -44,7 +44,7 @@ unsafe fn run(
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -52,11 +52,11 @@ unsafe fn run(
     // (0 means "read it from the shape at run time").
     unsafe {
         match (s.kh, s.kw, s.sw) {
-            (3, 3, 1) => body::<3, 3, 1>(s, input, w, bias, act, silu, out, rows),
-            (3, 3, 2) => body::<3, 3, 2>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 1) => body::<5, 5, 1>(s, input, w, bias, act, silu, out, rows),
-            (5, 5, 2) => body::<5, 5, 2>(s, input, w, bias, act, silu, out, rows),
-            _ => body::<0, 0, 0>(s, input, w, bias, act, silu, out, rows),
+            (3, 3, 1) => body::<3, 3, 1>(s, input, w, bias, act, scale, out, rows),
+            (3, 3, 2) => body::<3, 3, 2>(s, input, w, bias, act, scale, out, rows),
+            (5, 5, 1) => body::<5, 5, 1>(s, input, w, bias, act, scale, out, rows),
+            (5, 5, 2) => body::<5, 5, 2>(s, input, w, bias, act, scale, out, rows),
+            _ => body::<0, 0, 0>(s, input, w, bias, act, scale, out, rows),
         }
     }
 }
@@ -96,26 +96,6 @@ unsafe fn finish(p: *mut f32, mask: u16, acc: __m512, lo: __m512, hi: __m512, cl
     unsafe { _mm512_mask_storeu_ps(p, mask, y) }
 }
 
-/// SiLU in place on `n` pixels `stride` values apart from `p` (lanes of `mask`): one output row
-/// of one channel group, just stored and still in L1. Kept out of line: inlined, its constants
-/// crowd the registers of the pixel blocks (the GEMM tile spilled its accumulators that way).
-///
-/// # Safety
-/// The `n` pixels are valid for reading and writing the lanes set in `mask`; the CPU supports
-/// AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline(never)]
-unsafe fn silu_pixels(p: *mut f32, stride: usize, n: usize, mask: u16) {
-    for j in 0..n {
-        // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
-        unsafe {
-            let q = p.add(j * stride);
-            _mm512_mask_storeu_ps(q, mask, crate::f32::silu::silu512(_mm512_maskz_loadu_ps(mask, q)));
-        }
-    }
-}
-
 /// The kernel body, monomorphised for `KH x KW` taps at horizontal stride `SW`
 /// (`0` = generic: taken from `s`, weights read from memory per tap).
 ///
@@ -135,7 +115,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -144,7 +124,9 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     let (c, taps) = (s.c, kh * kw);
     let (ox_lo, ox_hi) = interior_x(s);
     let (lo, hi) = act.bounds();
-    let clamp = act != Activation::None;
+    // Not for the identity clamp stage (None and the non-clamp activations).
+    let clamp = (lo, hi) != (f32::NEG_INFINITY, f32::INFINITY);
+    let post = crate::f32::act::Post::new(act, scale);
     let (lo, hi) = (_mm512_set1_ps(lo), _mm512_set1_ps(hi));
     let (ip, wp, bp, op) = (input.as_ptr(), w.data.as_ptr(), bias.as_ptr(), out.as_mut_ptr());
     // Channel groups outside the rows: the `kh` input rows of one group (`kh * w` lines) stay in
@@ -155,7 +137,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     if KH == 3 && KW == 3 {
         while ch0 + 2 * L <= c {
             // SAFETY: forwarded preconditions; channels ch0..ch0 + 32 are inside c.
-            unsafe { pair::<KH, KW, SW>(s, input, w, bias, ch0, lo, hi, clamp, silu, out, rows.clone()) };
+            unsafe { pair::<KH, KW, SW>(s, input, w, bias, ch0, lo, hi, clamp, post, out, rows.clone()) };
             ch0 += 2 * L;
         }
     }
@@ -242,8 +224,9 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
                     ox += 1;
                 }
                 // One call per row and group (the call clobbers the weight registers).
-                if silu {
-                    silu_pixels(op.add(ri * s.ow * c + ch), c, s.ow, mask);
+                if let Some(p) = post {
+                    let o = op.add(ri * s.ow * c + ch);
+                    crate::f32::act::post_block512::<1>(p.act, p.scale_at(ch), o, c, s.ow, &[mask]);
                 }
             }
         }
@@ -375,7 +358,7 @@ unsafe fn pair<const KH: usize, const KW: usize, const SW: usize>(
     lo: __m512,
     hi: __m512,
     clamp: bool,
-    silu: bool,
+    post: Option<crate::f32::act::Post>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -427,9 +410,10 @@ unsafe fn pair<const KH: usize, const KW: usize, const SW: usize>(
                 finish(dst.add(L), mask, edge::<KH, KW>(&e, bvb, &wb), lo, hi, clamp);
                 ox += 1;
             }
-            if silu {
-                silu_pixels(op.add(ri * s.ow * c + ch), c, s.ow, mask);
-                silu_pixels(op.add(ri * s.ow * c + ch + L), c, s.ow, mask);
+            if let Some(p) = post {
+                let o = op.add(ri * s.ow * c + ch);
+                crate::f32::act::post_block512::<1>(p.act, p.scale_at(ch), o, c, s.ow, &[mask]);
+                crate::f32::act::post_block512::<1>(p.act, p.scale_at(ch + L), o.add(L), c, s.ow, &[mask]);
             }
         }
     }
@@ -487,7 +471,7 @@ unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(
     _: &PackedDw,
     _: &[f32],
     _: Activation,
-    _: bool,
+    _: Option<&[f32]>,
     _: &mut [f32],
     _: Range<usize>,
 ) {

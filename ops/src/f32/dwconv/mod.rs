@@ -9,8 +9,8 @@
 //! stride 1 and 2, and a generic path for any other `kh x kw` and stride.
 //!
 //! # Determinism
-//! Every output element is `act((sum over in-bounds taps in (ky, kx) order) + bias)` (then SiLU
-//! with [`dwconv_silu`]); the AVX-512 and AVX2 variants start their FMA chains from the bias
+//! Every output element is `act((sum over in-bounds taps in (ky, kx) order) + bias) * scale`
+//! (see [`dwconv`]); the AVX-512 and AVX2 variants start their FMA chains from the bias
 //! instead (`act(bias + taps in (ky, kx) order)`, one add fewer per output), so they match the
 //! unfused reference within its rounding bound, not bit for bit. Each variant does the same
 //! operations whether the pixel is on the border or inside, so any split of the output rows
@@ -42,7 +42,8 @@ pub struct DwVariant {
 /// # Safety
 /// The caller guarantees what [`dwconv`] checks (shape, slice lengths, weights packed by this
 /// variant with `w.c`, `w.kh`, `w.kw` matching the shape) and that the CPU supports the ISA.
-type DwFn = unsafe fn(&DwShape, &[f32], &PackedDw, &[f32], Activation, bool, &mut [f32], Range<usize>);
+type DwFn =
+    unsafe fn(&DwShape, &[f32], &PackedDw, &[f32], Activation, Option<&[f32]>, &mut [f32], Range<usize>);
 
 impl DwVariant {
     /// True when this CPU can run the variant.
@@ -157,45 +158,33 @@ impl PackedDw {
     }
 }
 
-/// Computes output rows `rows` of `act(dwconv(input) + bias)` into `out`.
+/// Computes output rows `rows` of `act(dwconv(input) + bias) * scale[ch]` into `out`.
 ///
 /// `input` is one NHWC image `h x w x c`; `out` holds exactly the requested rows
-/// (`rows.len() * ow * c` values).
+/// (`rows.len() * ow * c` values). Clamp activations are applied in registers before the store;
+/// the others, and the optional per-channel multiplier `scale` (`c` values, applied last, as
+/// squeeze-excitation scales a block's activated output), by the activation of the variant's
+/// ISA level on each output row of a channel group just stored (in L1): [`Activation::apply`]
+/// in the reference, the same bits as [`crate::f32::act::apply_inplace_isa`] at that level in
+/// the others.
 ///
 /// # Panics
 /// On inconsistent lengths (planner bugs).
+#[allow(clippy::too_many_arguments)] // the shape, the data, the epilogue and the rows
 pub fn dwconv(
     s: &DwShape,
     input: &[f32],
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    out: &mut [f32],
-    rows: Range<usize>,
-) {
-    dwconv_silu(s, input, w, bias, act, false, out, rows)
-}
-
-/// [`dwconv`], then SiLU on every output when `silu` (in registers, before the store):
-/// [`crate::f32::silu::silu`] in the reference, the SiLU of the variant's ISA level in the others
-/// (the same bits as [`crate::f32::silu::silu_inplace_isa`] at that level after [`dwconv`]).
-///
-/// # Panics
-/// On inconsistent lengths (planner bugs).
-#[allow(clippy::too_many_arguments)] // dwconv's arguments plus the SiLU flag
-pub fn dwconv_silu(
-    s: &DwShape,
-    input: &[f32],
-    w: &PackedDw,
-    bias: &[f32],
-    act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
     assert!(input.len() >= s.h * s.w * s.c, "dwconv: input too short");
     assert!(w.c == s.c && w.kh == s.kh && w.kw == s.kw, "dwconv: weights do not match shape");
     assert!(bias.len() >= s.c, "dwconv: bias too short");
+    assert!(scale.is_none_or(|m| m.len() >= s.c), "dwconv: scale too short");
     assert!(rows.end <= s.oh && out.len() >= rows.len() * s.ow * s.c, "dwconv: out too short");
     assert!(s.sh > 0 && s.sw > 0, "dwconv: zero stride");
     // The output size must not read past the padded input (a planner bug otherwise).
@@ -212,7 +201,7 @@ pub fn dwconv_silu(
     assert!(w.data.len() >= v.packed_len(w.c, w.kh * w.kw), "dwconv: packed data too short");
     // SAFETY: the asserts above establish every precondition of DwFn: shape and slices agree,
     // the weights have v's layout and length, and the CPU supports v.isa.
-    unsafe { (v.run)(s, input, w, bias, act, silu, out, rows) }
+    unsafe { (v.run)(s, input, w, bias, act, scale, out, rows) }
 }
 
 /// Computes the same as [`dwconv`] with an explicit variant.
@@ -227,13 +216,14 @@ pub fn dwconv_variant(
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) -> Result<(), crate::f32::gemm::VariantMismatch> {
     if v.name != w.variant.name {
         return Err(crate::f32::gemm::VariantMismatch { expected: v.name, found: w.variant.name });
     }
-    dwconv(s, input, w, bias, act, out, rows);
+    dwconv(s, input, w, bias, act, scale, out, rows);
     Ok(())
 }
 

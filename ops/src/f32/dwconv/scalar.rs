@@ -6,30 +6,17 @@ use std::ops::Range;
 
 /// The reference: one channel at a time, `acc += x * w` (unfused) over taps in order.
 pub(super) const VARIANT: DwVariant =
-    DwVariant { name: "f32_dwconv_c1_scalar", isa: Isa::Scalar, lanes: 1, run: dwconv_silu };
+    DwVariant { name: "f32_dwconv_c1_scalar", isa: Isa::Scalar, lanes: 1, run: dwconv };
 
-/// Reference; see [`super::dwconv`].
+/// Reference: `act.apply(acc + bias) * scale[ch]`; see [`super::dwconv`].
+#[allow(clippy::too_many_arguments)] // the DwFn signature
 pub fn dwconv(
     s: &DwShape,
     input: &[f32],
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    out: &mut [f32],
-    rows: Range<usize>,
-) {
-    dwconv_silu(s, input, w, bias, act, false, out, rows)
-}
-
-/// Reference with the optional SiLU ([`crate::f32::silu::silu`]); see [`super::dwconv_silu`].
-#[allow(clippy::too_many_arguments)] // dwconv's arguments plus the SiLU flag
-pub fn dwconv_silu(
-    s: &DwShape,
-    input: &[f32],
-    w: &PackedDw,
-    bias: &[f32],
-    act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -53,7 +40,10 @@ pub fn dwconv_silu(
                     }
                 }
                 let y = act.apply(acc + bias[ch]);
-                out[(ri * s.ow + ox) * c + ch] = if silu { crate::f32::silu::silu(y) } else { y };
+                out[(ri * s.ow + ox) * c + ch] = match scale {
+                    Some(m) => y * m[ch],
+                    None => y,
+                };
             }
         }
     }
@@ -71,7 +61,7 @@ mod tests {
         let w = PackedDw::pack(Isa::Scalar, 1, 3, 3, &[1.0; 9]);
         let s = DwShape { h: 3, w: 3, c: 1, kh: 3, kw: 3, sh: 2, sw: 2, pad: Pad4::same(1), oh: 2, ow: 2 };
         let mut out = [0.0; 4];
-        dwconv(&s, &input, &w, &[0.0], Activation::None, &mut out, 0..2);
+        dwconv(&s, &input, &w, &[0.0], Activation::None, None, &mut out, 0..2);
         // top-left: 1+2+4+5; top-right: 2+3+5+6; bottom-left: 4+5+7+8; bottom-right: 5+6+8+9
         assert_eq!(out, [12.0, 16.0, 24.0, 28.0]);
     }
@@ -87,7 +77,7 @@ mod tests {
         let pad = Pad4 { top: 0, bottom: 1, left: 0, right: 1 };
         let s = DwShape { h: 2, w: 2, c: 2, kh: 3, kw: 3, sh: 2, sw: 2, pad, oh: 1, ow: 1 };
         let mut out = [0.0; 2];
-        dwconv(&s, &input, &w, &[0.5, 0.0], Activation::Relu6, &mut out, 0..1);
+        dwconv(&s, &input, &w, &[0.5, 0.0], Activation::Relu6, None, &mut out, 0..1);
         // ch0 centre = input(1,1) = 4 -> 4.5; ch1 top-left = input(0,0) = 10 -> clamp 6.
         assert_eq!(out, [4.5, 6.0]);
     }

@@ -27,7 +27,7 @@ unsafe fn run(
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -35,6 +35,7 @@ unsafe fn run(
     let (ox_lo, ox_hi) = interior_x(s);
     let (lo, hi) = act.bounds();
     let (lo, hi) = (f32x8::splat(lo), f32x8::splat(hi));
+    let post = crate::f32::act::Post::new(act, scale);
     let load = |src: &[f32], at: usize, n: usize| {
         if n == L {
             let v: [f32; L] = src[at..at + L].try_into().expect("8 values");
@@ -55,6 +56,7 @@ unsafe fn run(
                 *x = load(&w.data, (g * taps + t) * L, L);
             }
             let bv = load(bias, ch, n);
+            let sv = scale.map(|m| load(m, ch, n));
             for ox in 0..s.ow {
                 let ix0 = (ox * s.sw) as isize - s.pad.left as isize;
                 let mut acc = f32x8::ZERO;
@@ -77,8 +79,8 @@ unsafe fn run(
                 // Compare-and-blend keeps NaN (comparisons are false), as Activation::apply does.
                 y = y.cmp_lt(lo).blend(lo, y);
                 y = y.cmp_gt(hi).blend(hi, y);
-                if silu {
-                    y = f32x8::new(y.to_array().map(crate::f32::silu::silu_wide));
+                if let Some(p) = post {
+                    y = crate::f32::act::post_wide8(p.act, sv, y);
                 }
                 let at = (ri * s.ow + ox) * c + ch;
                 out[at..at + n].copy_from_slice(&y.to_array()[..n]);

@@ -172,34 +172,8 @@ unsafe fn tile_body<const MR: usize, const NV: usize, const FULL: bool>(t: &Tile
                 store::<FULL>(t.c.add(i * t.ldc + v * 8), mask[v], y);
             }
         }
-        if t.silu {
-            silu_tile::<NV, FULL>(t.c, t.ldc, MR, &mask);
-        }
-    }
-}
-
-/// SiLU in place on the `rows x (NV * 8)` tile at `c` (lanes of `mask`), just stored and still
-/// in L1; out of line so that its constants do not crowd the tile's registers.
-///
-/// # Safety
-/// `c` is valid for `rows` rows of `ldc` values, read and written on the lanes of `mask`; the
-/// CPU supports AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline(never)]
-unsafe fn silu_tile<const NV: usize, const FULL: bool>(
-    c: *mut f32,
-    ldc: usize,
-    rows: usize,
-    mask: &[__m256i; NV],
-) {
-    for i in 0..rows {
-        for (v, &mk) in mask.iter().enumerate() {
-            // SAFETY: forwarded to the caller; vmaskmov does not touch masked-off lanes.
-            unsafe {
-                let p = c.add(i * ldc + v * 8);
-                store::<FULL>(p, mk, crate::f32::silu::silu256(load::<FULL>(p, mk)));
-            }
+        if t.post {
+            crate::f32::act::post_block256::<NV, FULL>(t.act, t.scale, t.c, t.ldc, MR, &mask);
         }
     }
 }

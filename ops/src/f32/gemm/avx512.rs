@@ -235,30 +235,8 @@ unsafe fn tile_mxn<const MR: usize, const NV: usize>(t: &TileArgs) {
                 _mm512_mask_storeu_ps(t.c.add(i * t.ldc + v * 16), mask[v], y);
             }
         }
-        if t.silu {
-            silu_tile::<NV>(t.c, t.ldc, MR, &mask);
-        }
-    }
-}
-
-/// SiLU in place on the `rows x (NV * 16)` tile at `c` (lanes of `mask`), just stored and still
-/// in L1. Kept out of line: inlined, its constants are hoisted above the K loop of the tile and
-/// spill its accumulators (2.5x slower GEMMs, SiLU or not).
-///
-/// # Safety
-/// `c` is valid for `rows` rows of `ldc` values, read and written on the lanes of `mask`; the
-/// CPU supports AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline(never)]
-unsafe fn silu_tile<const NV: usize>(c: *mut f32, ldc: usize, rows: usize, mask: &[u16; NV]) {
-    for i in 0..rows {
-        for (v, &mk) in mask.iter().enumerate() {
-            // SAFETY: forwarded to the caller; masked-off lanes are not accessed.
-            unsafe {
-                let p = c.add(i * ldc + v * 16);
-                _mm512_mask_storeu_ps(p, mk, crate::f32::silu::silu512(_mm512_maskz_loadu_ps(mk, p)));
-            }
+        if t.post {
+            crate::f32::act::post_block512::<NV>(t.act, t.scale, t.c, t.ldc, MR, &mask);
         }
     }
 }

@@ -3,8 +3,10 @@
 //!
 //! `A` is row-major `m x k` (an NHWC activation with `k` channels, batch and pixels folded
 //! into `m`), `B` is a weight matrix packed once at load time into [`PackedB`], `C` is
-//! row-major `m x n`. The epilogue is fused: bias, then residual, then activation, then
-//! optionally SiLU (the SiLU of the variant's ISA level, see [`crate::f32::silu`]).
+//! row-major `m x n`. The epilogue is fused: bias, then residual, then the activation, then
+//! the optional per-column multiplier (see [`Epilogue`]). Clamp activations are applied in
+//! registers; the others (and the multiplier) by the activation of the variant's ISA level
+//! ([`crate::f32::act`]) on each register tile just stored, while it is in L1.
 //!
 //! # Variants
 //! Every kernel is listed in [`VARIANTS`]. The SIMD variants share one driver
@@ -212,30 +214,34 @@ fn transpose_nk(n: usize, k: usize, w: &[f32]) -> Vec<f32> {
     b
 }
 
-/// The fused epilogue of a GEMM: `c = act(acc + bias[j] + residual[i, j])`, then SiLU if asked.
+/// The fused epilogue of a GEMM: `c = act(acc + bias[j] + residual[i, j]) * scale[j]`.
+///
+/// The multiplier comes last because it is what squeeze-excitation does: it scales each
+/// channel of a block's activated output (`x * se(x)` with `x = act(conv(..))`), so it cannot
+/// be folded into the bias or the weights before the activation.
 #[derive(Clone, Copy, Debug)]
 pub struct Epilogue<'a> {
     /// Per-column bias of length `n`, or none.
     pub bias: Option<&'a [f32]>,
     /// Row-major `m x n` matrix added after the bias, with row stride `ldr`.
     pub residual: Option<(&'a [f32], usize)>,
-    /// Activation applied after bias and residual.
+    /// Activation applied after bias and residual: [`Activation::apply`] in the reference, the
+    /// activation of the variant's ISA level in the others (the same bits as
+    /// [`crate::f32::act::apply_inplace_isa`] at that level).
     pub act: Activation,
-    /// SiLU applied last (after `act`): [`crate::f32::silu::silu`] in the reference, the
-    /// SiLU of the variant's ISA level in the others (the same bits as
-    /// [`crate::f32::silu::silu_inplace_isa`] at that level).
-    pub silu: bool,
+    /// Per-column multiplier of length `n` applied after the activation, or none.
+    pub scale: Option<&'a [f32]>,
 }
 
 impl Epilogue<'_> {
-    /// No bias, no residual, identity activation.
+    /// No bias, no residual, identity activation, no multiplier.
     pub const fn none() -> Epilogue<'static> {
-        Epilogue { bias: None, residual: None, act: Activation::None, silu: false }
+        Epilogue { bias: None, residual: None, act: Activation::None, scale: None }
     }
 }
 
-/// Computes `c[i*ldc + j] = act(sum_k a[i*lda + k] * B[k, j] + bias[j] + res[i*ldr + j])`
-/// for `i < m`, `j < b.n`, with the kernel `b` was packed for.
+/// Computes `c[i*ldc + j] = act(sum_k a[i*lda + k] * B[k, j] + bias[j] + res[i*ldr + j]) *
+/// scale[j]` for `i < m`, `j < b.n`, with the kernel `b` was packed for.
 ///
 /// Single-threaded; split rows across threads by passing disjoint row blocks of `a`, `c`
 /// and the residual (the result does not depend on the split). Rows of `a` may overlap
@@ -248,8 +254,7 @@ pub fn gemm(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: us
     run_checked(m, a, lda, b, c, ldc, epi, false)
 }
 
-/// [`gemm`] continuing from the values in `c`: `c = act(c + A · B + bias + residual)` (then
-/// SiLU). The multiply-add chain of each element goes on from `c` exactly as if the products
+/// [`gemm`] continuing from the values in `c`: `c = act(c + A · B + bias + residual) * scale`. The multiply-add chain of each element goes on from `c` exactly as if the products
 /// were appended to the previous call's `k` (no other rounding), so splitting a reduction into
 /// consecutive calls, the epilogue on the last, gives the bits of one call.
 ///
@@ -475,6 +480,9 @@ fn check_args(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &[f32], ldc: usiz
     if let Some((r, ldr)) = epi.residual {
         assert!(ldr >= b.n && r.len() >= (m - 1) * ldr + b.n, "gemm: residual too short");
     }
+    if let Some(s) = epi.scale {
+        assert!(s.len() >= b.n, "gemm: scale too short");
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -541,11 +549,15 @@ struct TileArgs {
     /// `residual[i0, j0]` or null, rows `ldr` apart.
     res: *const f32,
     ldr: usize,
-    /// Clamp bounds of the activation.
+    /// Clamp stage of the activation ([`Activation::bounds`]).
     lo: f32,
     hi: f32,
-    /// SiLU after the clamp.
-    silu: bool,
+    /// The activation, applied after the clamp stage when it is not a clamp.
+    act: Activation,
+    /// `scale[j0]` or null: the per-column multiplier, applied last.
+    scale: *const f32,
+    /// True when the tile needs the pass after its store: a non-clamp `act` or a `scale`.
+    post: bool,
     /// Software prefetch: `pf_lines` cache lines (16 values apart) from `pf`, one per K step
     /// (kernels may ignore it). Only a hint: the lines need not be valid memory.
     pf: *const f32,
@@ -621,7 +633,7 @@ unsafe fn drive(g: &Geom, tile: TileFn, call: &Call, region: Region) {
         let kc = g.kc.min(k - p0.min(k));
         // SAFETY: i0 + rows <= r1 <= m and p0 + kc <= k keep A inside `a` (check_args); the
         // panel at j0 holds k rows of w values from k * j0 (packed_len checked by the caller);
-        // C, bias and residual are addressed at (i0, j0) for ncols = min(w, n - j0) columns,
+        // C, bias, scale and residual are addressed at (i0, j0) for ncols = min(w, n - j0) columns,
         // inside the slices check_args validated and inside `region`. The tile function's ISA
         // is supported (caller).
         unsafe {
@@ -640,7 +652,9 @@ unsafe fn drive(g: &Geom, tile: TileFn, call: &Call, region: Region) {
                 ldr,
                 lo,
                 hi,
-                silu: epi.silu,
+                act: epi.act,
+                scale: epi.scale.map_or(std::ptr::null(), |s| s.as_ptr().add(j0)),
+                post: !epi.act.is_clamp() || epi.scale.is_some(),
                 pf: pf.0,
                 pf_lines: pf.1,
             };

@@ -21,7 +21,7 @@ pub fn pack(k: usize, n: usize, b: &[f32]) -> Vec<f32> {
     b[..k * n].to_vec()
 }
 
-/// Reference `C = act(A · B + bias + residual)` (then SiLU); see [`super::gemm`].
+/// Reference `C = act(A · B + bias + residual) * scale`; see [`super::gemm`].
 pub fn gemm(m: usize, a: &[f32], lda: usize, b: &PackedB, c: &mut [f32], ldc: usize, epi: &Epilogue) {
     reference(m, a, lda, b, c, ldc, epi, false)
 }
@@ -75,10 +75,9 @@ fn element(prev: f32, a_row: &[f32], b: &PackedB, j: usize, epi: &Epilogue, res:
         acc += r;
     }
     let y = epi.act.apply(acc);
-    if epi.silu {
-        crate::f32::silu::silu(y)
-    } else {
-        y
+    match epi.scale {
+        Some(s) => y * s[j],
+        None => y,
     }
 }
 
@@ -122,7 +121,7 @@ mod tests {
         let res = [0.0, 0.0, -7.0, 1.0];
         let mut c = [0.0; 4];
         let epi =
-            Epilogue { bias: Some(&bias), residual: Some((&res, 2)), act: Activation::Relu6, silu: false };
+            Epilogue { bias: Some(&bias), residual: Some((&res, 2)), act: Activation::Relu6, scale: None };
         gemm(2, &a, 2, &b, &mut c, 2, &epi);
         assert_eq!(c, [5.5, 0.0, 4.5, 0.0]);
     }

@@ -109,6 +109,7 @@ unsafe fn tile_m<const MR: usize>(t: &TileArgs) {
         let lo = f32x8::splat(t.lo);
         let hi = f32x8::splat(t.hi);
         let bias = if t.bias.is_null() { f32x8::ZERO } else { load(t.bias, nc) };
+        let scale = if t.scale.is_null() { None } else { Some(load(t.scale, nc)) };
         for (i, &x) in acc.iter().enumerate() {
             let mut y = x;
             if !t.bias.is_null() {
@@ -120,8 +121,8 @@ unsafe fn tile_m<const MR: usize>(t: &TileArgs) {
             // Compare-and-blend keeps NaN (comparisons are false), as Activation::apply does.
             y = y.cmp_lt(lo).blend(lo, y);
             y = y.cmp_gt(hi).blend(hi, y);
-            if t.silu {
-                y = f32x8::new(y.to_array().map(crate::f32::silu::silu_wide));
+            if t.post {
+                y = crate::f32::act::post_wide8(t.act, scale, y);
             }
             store(t.c.add(i * t.ldc), nc, y);
         }
