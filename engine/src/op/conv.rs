@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use stairnet_ops::f32::conv::{ConvShape, PackedConv};
 use stairnet_ops::f32::dwconv::{DwShape, PackedDw};
 use stairnet_ops::f32::gemm::PackedB;
-use stairnet_ops::f32::{conv, dwconv, gemm, silu};
+use stairnet_ops::f32::{act, conv, dwconv, gemm};
 use stairnet_ops::pad::conv_out_len;
 use stairnet_ops::{Activation, Isa, Pad4};
 use std::sync::Arc;
@@ -110,8 +110,6 @@ pub struct Conv {
     pub bias: Vec<f32>,
     /// Activation after bias and residual.
     pub act: Activation,
-    /// Apply SiLU after `act` (MobileViT); run on each output block while it is in cache.
-    pub silu: bool,
 }
 
 impl Conv {
@@ -141,19 +139,21 @@ impl Conv {
         } else {
             ConvWeights::General(Arc::new(PackedConv::pack(isa, cout, cin / groups, kh, kw, w)))
         };
-        Conv { cin, cout, kernel, stride, pad, groups, weights, bias, act, silu: false }
+        Conv { cin, cout, kernel, stride, pad, groups, weights, bias, act }
     }
 
-    /// The same convolution followed by SiLU.
+    /// The same convolution with SiLU as its activation (in place of `act`, which the models
+    /// that call this leave at [`Activation::None`]).
     pub fn with_silu(mut self) -> Conv {
-        self.silu = true;
+        self.act = Activation::Silu;
         self
     }
 
-    /// SiLU over a finished output block, when this layer has it.
+    /// A non-clamp activation over a finished output block (the hybrid GEMM applies clamps
+    /// only; the f32 kernels apply every activation themselves).
     pub(crate) fn post(&self, isa: Isa, o: &mut [f32]) {
-        if self.silu {
-            silu::silu_inplace_isa(isa, o);
+        if !self.act.is_clamp() {
+            act::apply_inplace_isa(isa, self.act, o);
         }
     }
 }
@@ -299,7 +299,7 @@ impl OpDef for Conv {
                         bias: Some(&self.bias),
                         residual: res.map(|r| (r, nn)),
                         act: self.act,
-                        silu: self.silu,
+                        scale: None,
                     };
                     let job =
                         gemm::GemmSplit::new(threads, m, &x[..m * k], k, b, &mut out[..m * nn], nn, &epi);
@@ -312,7 +312,7 @@ impl OpDef for Conv {
                         bias: Some(&self.bias),
                         residual: res.map(|r| (&r[rows.start * nn..rows.end * nn], nn)),
                         act: self.act,
-                        silu: self.silu,
+                        scale: None,
                     };
                     gemm::gemm(rows.len(), &x[rows.start * k..rows.end * k], k, b, o, nn, &epi);
                 });
@@ -324,7 +324,7 @@ impl OpDef for Conv {
                     for_images(rows, s.oh, |img, r, off| {
                         let input = &x[img * img_len..(img + 1) * img_len];
                         let o = &mut o[off * row_len..(off + r.len()) * row_len];
-                        dwconv::dwconv_silu(&s, input, wt, &self.bias, self.act, self.silu, o, r);
+                        dwconv::dwconv(&s, input, wt, &self.bias, self.act, None, o, r);
                     });
                 });
             }
@@ -337,7 +337,6 @@ impl OpDef for Conv {
                         let o = &mut o[off * row_len..(off + r.len()) * row_len];
                         conv::conv2d(&s, input, wt, &self.bias, self.act, o, r);
                     });
-                    self.post(cx.isa, o);
                 });
             }
             (w, g) => return Err(Error::internal(format!("{} weights planned as {g:?}", w.family()))),

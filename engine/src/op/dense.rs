@@ -97,7 +97,7 @@ impl OpDef for Dense {
             hy.run(m, 1, x, None, scratch, out, cx.pool, cx.threads);
             return Ok(());
         }
-        let epi = gemm::Epilogue { bias: Some(&self.bias), residual: None, act: self.act, silu: false };
+        let epi = gemm::Epilogue { bias: Some(&self.bias), residual: None, act: self.act, scale: None };
         gemm::gemm(m, &x[..m * self.k], self.k, &self.weights, &mut out[..m * self.m], self.m, &epi);
         Ok(())
     }
@@ -145,7 +145,7 @@ impl HybridCall<'_> {
                     w_scale: &self.h.w_scale,
                     bias: self.bias,
                     residual: ri.map(|res| (&res[r.start * n..r.end * n], n)),
-                    act: self.act,
+                    act: self.act.clamp_stage(),
                 };
                 qgemm::qgemm_f32(r.len(), &qi[r.start * k..r.end * k], k, &self.h.packed, o, n, &ep);
             });

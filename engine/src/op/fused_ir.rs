@@ -78,7 +78,6 @@ pub(crate) fn run(
     let (cin, e, cout) = (ex.cin, ex.cout, pr.cout);
     let rows_total = f.images * s.oh;
     let row_len = s.ow * cout;
-    let isa = cx.isa;
     // Output rows oy0..oy1 of image `img` into `o` (exactly those rows). `carry` is the image
     // and the input rows [ha, hb) whose expanded values `ebuf` holds; a band that starts
     // inside them (the next band of the same run) reuses the overlap.
@@ -104,11 +103,10 @@ pub(crate) fn run(
             match (&ex.weights, f.expand_conv) {
                 (ConvWeights::General(wc), Some(cs)) => {
                     conv::conv2d(&cs, x_img, wc, &ex.bias, ex.act, dst, first_new..b);
-                    ex.post(isa, dst);
                 }
                 (ConvWeights::Pointwise(b1), _) => {
                     let epi =
-                        gemm::Epilogue { bias: Some(&ex.bias), residual: None, act: ex.act, silu: ex.silu };
+                        gemm::Epilogue { bias: Some(&ex.bias), residual: None, act: ex.act, scale: None };
                     let src = &x_img[first_new * s.w * cin..b * s.w * cin];
                     gemm::gemm((b - first_new) * s.w, src, cin, b1, dst, e, &epi);
                 }
@@ -128,13 +126,13 @@ pub(crate) fn run(
         };
         let d = &mut dbuf[..band_rows * s.ow * e];
         let src = &ebuf[..(b - a) * s.w * e];
-        dwconv::dwconv_silu(&bs, src, w2, &dw.bias, dw.act, dw.silu, d, 0..band_rows);
+        dwconv::dwconv(&bs, src, w2, &dw.bias, dw.act, None, d, 0..band_rows);
         let res_img = res.map(|rr| &rr[img * s.oh * row_len..(img + 1) * s.oh * row_len]);
         let epi = gemm::Epilogue {
             bias: Some(&pr.bias),
             residual: res_img.map(|rr| (&rr[oy0 * row_len..oy1 * row_len], cout)),
             act: pr.act,
-            silu: pr.silu,
+            scale: None,
         };
         gemm::gemm(band_rows * s.ow, d, e, b3, o, cout, &epi);
     };

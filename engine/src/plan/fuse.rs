@@ -147,9 +147,10 @@ pub fn fusion_candidates(graph: &Graph) -> Vec<usize> {
         Op::Conv(c) => Some(c),
         _ => None,
     };
-    // SiLU after the expansion and the depthwise step is applied inside the band; the
-    // projection's epilogue has no SiLU slot.
-    let plain = |i: usize| conv(i).is_some_and(|c| !c.silu);
+    // Any activation of the expansion and the depthwise step is applied inside the band; a
+    // projection with a non-clamp activation (SiLU) is not fused (as before activations were
+    // an enum: the same fusion decisions for MobileNetV2 and MobileViT).
+    let plain = |i: usize| conv(i).is_some_and(|c| c.act.is_clamp());
     // A dense (non-grouped) convolution such as the stem can feed the band too: its kernel
     // computes any range of output rows from the whole input image.
     let dense =
