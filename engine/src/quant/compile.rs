@@ -497,3 +497,27 @@ fn read_layer(
     };
     Some((weights, scales, bias))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use stairnet_ops::Activation;
+
+    #[test]
+    fn non_clamp_activations_are_refused_with_the_layer_name() {
+        let q = QuantParams { scale: 0.05, zero_point: -10 };
+        assert_eq!(
+            integer_activation("l", Activation::Relu6, q, -128, 127, QFormat::Int8).unwrap(),
+            (-10, 110)
+        );
+        for act in Activation::ALL.into_iter().filter(|a| !a.is_clamp()) {
+            match integer_activation("stem.conv", act, q, -128, 127, QFormat::Int8) {
+                Err(Error::InvalidConfig { key, reason }) => {
+                    assert_eq!(key, "stem.conv");
+                    assert!(reason.contains(&format!("{act:?}")), "{reason}");
+                }
+                other => panic!("{act:?}: {other:?}"),
+            }
+        }
+    }
+}
