@@ -1,8 +1,8 @@
 //! SiLU (swish): `x * sigmoid(x)`.
 //!
-//! Besides the in-place passes here, the GEMM and depthwise kernels apply the same functions
-//! in their epilogues (`Epilogue::silu`, [`crate::f32::dwconv::dwconv_silu`]): each ISA level
-//! has one SiLU ([`silu`] for `Scalar`, the polynomial [`silu_wide`] for `Wide`, the AVX2 and
+//! Besides the in-place passes here, the GEMM, depthwise and convolution kernels apply the same
+//! functions in their epilogues (through [`crate::f32::act`], for [`crate::Activation::Silu`]):
+//! each ISA level has one SiLU ([`silu`] for `Scalar`, the polynomial [`silu_wide`] for `Wide`, the AVX2 and
 //! AVX-512 vector functions below), so a fused epilogue and a separate pass give the same bits.
 
 use crate::isa::Level;
