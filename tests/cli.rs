@@ -949,8 +949,9 @@ fn hostile_use_of_every_command_is_one_line_and_writes_nothing() {
     std::fs::create_dir_all(&cal_dir).unwrap();
     std::fs::write(cal_dir.join("one.png"), png(2)).unwrap();
     let cal_dir = s(&cal_dir);
+    // (`info` describes any size without allocating it: not an error, see
+    // `max_memory_refuses_a_size_before_allocating`.)
     for size in ["20000", "1000000"] {
-        add(format!("info --input-size {size}"), &["info", "--weights", &w, "--input-size", size]);
         add(
             format!("classify --input-size {size}"),
             &["classify", "--weights", &w, &img, "--input-size", size],

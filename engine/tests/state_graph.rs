@@ -5,7 +5,7 @@
 use stairnet_engine::graph::{Concat, Dense, Graph, Op, SlotShape};
 use stairnet_engine::image_input::Normalization;
 use stairnet_engine::op::{add::Add, reshape::Reshape, state};
-use stairnet_engine::{Error, Layout, Model, ModelInfo, SessionOptions, Tensor};
+use stairnet_engine::{Error, Layout, Model, ModelInfo, SessionOptions, Shape, Tensor};
 use stairnet_ops::f32::gemm::PackedB;
 use stairnet_ops::{Activation, Isa};
 use std::sync::Arc;
@@ -161,7 +161,7 @@ fn the_memory_limit_is_checked_before_allocating() {
 fn an_image_shape_for_a_vector_graph_is_an_input_error() {
     let m = model(Isa::detect());
     let mut s = m.session(SessionOptions { threads: 1, ..Default::default() }).unwrap();
-    let e = s.prepare(1, 8, 8).unwrap_err();
+    let e = s.prepare_shapes(&[Shape::nhwc(1, 8, 8, 4), Shape::nc(1, 4)]).unwrap_err();
     assert!(matches!(e, Error::InputShape { .. }), "{e}");
     assert_eq!(s.arena_bytes(), 0);
 }
