@@ -20,6 +20,8 @@ const ROUNDS: usize = 15;
 /// f32 multiply-accumulates per second (in units of 10^9) that one thread sustains with the
 /// FMA instructions of `isa` (capped at what the CPU supports), or `None` below `Avx2` (no
 /// FMA kernels there to compare with).
+// Off x86-64 every arm returns early (no FMA round for other targets yet).
+#[cfg_attr(not(target_arch = "x86_64"), allow(unreachable_code))]
 pub fn f32_fma_gmacs(isa: Isa) -> Option<f64> {
     let isa = isa.intersect(Isa::detect());
     let (lanes, round): (usize, fn() -> f32) = match isa.level() {

@@ -14,6 +14,7 @@ use crate::quant::dwconv::vreq::Req512;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn shifts_ok(m: &[(i32, i32)]) -> bool {
     m.iter().all(|&(_, s)| (-31..=30).contains(&s))
 }

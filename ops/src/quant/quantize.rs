@@ -13,10 +13,12 @@ use crate::Isa;
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn use_avx512(isa: Isa) -> bool {
     isa >= Isa::Avx512 && Isa::Avx512.is_supported()
 }
 
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn use_avx2(isa: Isa) -> bool {
     isa >= Isa::Avx2 && Isa::Avx2.is_supported()
 }

@@ -7,7 +7,9 @@
 //! loads and 4 broadcasts for 8 FMAs (8 accumulators + 2 weights + 1 broadcast of 16 ymm) (an im2col + GEMM would first copy 27 values per pixel).
 //! Indicative figures in the docs of `VARIANT`.
 
-use super::{interior_x, ConvShape, ConvVariant, Kind, PackedConv};
+#[cfg(target_arch = "x86_64")]
+use super::interior_x;
+use super::{ConvShape, ConvVariant, Kind, PackedConv};
 use crate::{Activation, Isa};
 use std::ops::Range;
 

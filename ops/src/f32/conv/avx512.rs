@@ -4,8 +4,12 @@
 //! Why it wins on the 3-channel stem: per `(ky, kx, ci)` tap the 4-pixel step issues 2 weight
 //! loads and 4 broadcasts for 8 FMAs (an im2col + GEMM would first copy 27 values per pixel).
 //! Indicative figures in the docs of `VARIANT`.
+// Off x86-64 only the stubs of this file are reachable; its x86 helpers stay compiled.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
-use super::{interior_x, ConvShape, ConvVariant, Kind, PackedConv};
+#[cfg(target_arch = "x86_64")]
+use super::interior_x;
+use super::{ConvShape, ConvVariant, Kind, PackedConv};
 use crate::{Activation, Isa};
 use std::ops::Range;
 

@@ -320,6 +320,7 @@ fn grouped(
 }
 
 /// Output pixels `ox` whose taps are all inside the row: `[lo, hi)`.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn interior_x(s: &ConvShape) -> (usize, usize) {
     let lo = s.pad.left.div_ceil(s.sw).min(s.ow);
     let hi = if s.w + s.pad.left >= s.kw { ((s.w + s.pad.left - s.kw) / s.sw + 1).min(s.ow) } else { 0 };

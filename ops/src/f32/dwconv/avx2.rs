@@ -7,8 +7,12 @@
 //! independent chains; the border blocks are the same code with a per-column bounds check.
 //! Full channel groups use plain loads and stores (`vmaskmovps` stores are microcoded on AMD
 //! Zen); only a partial last group is masked. Indicative figures are in the docs of `VARIANT`.
+// Off x86-64 only the stubs of this file are reachable; its x86 helpers stay compiled.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
-use super::{interior_x, DwShape, DwVariant, PackedDw};
+#[cfg(target_arch = "x86_64")]
+use super::interior_x;
+use super::{DwShape, DwVariant, PackedDw};
 use crate::{Activation, Isa};
 use std::ops::Range;
 

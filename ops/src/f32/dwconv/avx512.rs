@@ -4,8 +4,12 @@
 //! Why it wins: per tap and 16 channels the interior loop issues one (masked) input load and one
 //! FMA, with the weights already in registers. Indicative figures (Intel(R) Xeon(R) Processor,
 //! model 167, best of 15 runs on a shared 2-core VM) are in the docs of `VARIANT`.
+// Off x86-64 only the stubs of this file are reachable; its x86 helpers stay compiled.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
-use super::{interior_x, DwShape, DwVariant, PackedDw};
+#[cfg(target_arch = "x86_64")]
+use super::interior_x;
+use super::{DwShape, DwVariant, PackedDw};
 use crate::{Activation, Isa};
 use std::ops::Range;
 

@@ -5,6 +5,8 @@
 //! so at `MR = 12` the two FMA ports, not the load ports, are the limit (24 of 32 zmm hold
 //! accumulators). Measured on Intel(R) Xeon(R) Processor (family 6 model 167, 2 shared
 //! cores, noisy): see the figures in the docs of `VARIANT_12X32` and `VARIANT_8X32`.
+// Off x86-64 only the stubs of this file are reachable; its x86 helpers stay compiled.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
 use super::{drive, pack_panels, panels_len, Call, GemmVariant, Geom, Region, TileArgs};
 use crate::Isa;

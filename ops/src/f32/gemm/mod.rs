@@ -560,7 +560,9 @@ struct TileArgs {
     post: bool,
     /// Software prefetch: `pf_lines` cache lines (16 values apart) from `pf`, one per K step
     /// (kernels may ignore it). Only a hint: the lines need not be valid memory.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pf: *const f32,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pf_lines: usize,
 }
 

@@ -5,6 +5,8 @@
 //! against the block's int16 weight pairs (`vpmaddwd`, exact: products of int8 and int9
 //! values), up to 4 pixels sharing each weight load. Requantisation is vectorised
 //! (`Req256`), prepared once per call for up to 8 blocks.
+// Off x86-64 only the stubs of this file are reachable; its x86 helpers stay compiled.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
 use super::{scalar, PackedQConv, QConvVariant};
 use crate::f32::conv::ConvShape;
@@ -279,6 +281,7 @@ unsafe fn body_rows(
 }
 
 /// Requantisation constants of output blocks, the first [`CACHED`] prepared once per call.
+#[cfg(target_arch = "x86_64")]
 type ReqCache = [(usize, __m256i, Option<Req256>); CACHED];
 
 /// One register tile of [`body_rows`]: `P` pixels (patches `k2` values apart at `patch`) x

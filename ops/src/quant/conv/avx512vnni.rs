@@ -9,6 +9,8 @@
 //! by `−(zp_in + 128) · Σ w`. Requantisation parameters of up to 8 output blocks are prepared
 //! once per call. The stem (`cin = 3`, 3x3, 27 values) is 7 `vpdpbusd` per 16 outputs.
 //! Needs AVX-512 F/BW/VL, VNNI and VBMI (`vpermb` packs small patches in a register).
+// Off x86-64 only the stubs of this file are reachable; its x86 helpers stay compiled.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
 use super::{scalar, PackedQConv, QConvVariant};
 use crate::f32::conv::ConvShape;

@@ -75,6 +75,7 @@ pub struct PackedQConv {
     /// Kernel columns.
     pub kw: usize,
     data: Vec<i8>,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     wsum: Vec<i32>,
     variant: &'static QConvVariant,
 }
@@ -191,6 +192,7 @@ pub fn qconv(
 /// Fills `patch[..K]` with output pixel `(oy, ox)`'s inputs in reduction order, padded taps
 /// set to `zp_in`, each value mapped through `f` (the variants' encodings).
 #[inline]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn gather<T: Copy>(
     s: &ConvShape,
     input: &[i8],

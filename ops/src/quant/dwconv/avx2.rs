@@ -8,6 +8,8 @@
 //! bias is corrected by `−zp_in · Σ w`, so padded rows and columns read `zp_in`. Output pixels
 //! go in blocks sharing column vectors (4 at 3x3 stride 1, 2 otherwise); requantisation is
 //! vectorised (`Req256`). Channel tails (fewer than 8 left) go through a small stack copy.
+// Off x86-64 only the stubs of this file are reachable; its x86 helpers stay compiled.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
 use super::{PackedQDw, QDwVariant};
 use crate::f32::dwconv::DwShape;

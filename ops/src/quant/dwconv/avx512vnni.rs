@@ -15,6 +15,8 @@
 //! pixels in blocks of 4 sharing them, requantisation by `Req512`.
 //!
 //! Needs AVX-512 F/BW/VL plus VNNI (`vpdpbusd`), VBMI (`vpermb`) and IFMA (`vpmadd52luq`).
+// Off x86-64 only the stubs of this file are reachable; its x86 helpers stay compiled.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 
 use super::{PackedQDw, QDwVariant};
 use crate::f32::dwconv::DwShape;

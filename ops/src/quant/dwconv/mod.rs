@@ -76,6 +76,7 @@ pub struct PackedQDw {
     /// Kernel columns.
     pub kw: usize,
     data: Vec<i8>,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     wsum: Vec<i32>,
     /// Per-channel `Σ |w|` (bounds the accumulators), padded like `wsum`.
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]

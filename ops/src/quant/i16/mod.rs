@@ -190,6 +190,7 @@ pub struct PackedQB16 {
     pub n: usize,
     /// Pairs accumulated in int32 before widening ([`PAIRS_PER_BLOCK`] or
     /// [`PAIRS_PER_BLOCK_ANY_I8`]).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     kb: usize,
     w8: Vec<i8>,
     w16: Vec<i16>,
@@ -277,6 +278,7 @@ pub(crate) struct GemmCall<'a> {
     pub rq: &'a Requant,
     pub add: Option<&'a QAdd16<'a>>,
     /// Every channel of `rq` is in the SIMD epilogue's exact range (module docs).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub fast_rq: bool,
 }
 
@@ -441,6 +443,7 @@ pub(crate) struct DwCall<'a> {
     pub bias: &'a [i64],
     pub rq: &'a Requant,
     pub rows: Range<usize>,
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub fast_rq: bool,
 }
 
