@@ -715,6 +715,22 @@ fn qgemm_all_supported_variants_exercised() {
             }
         }
     }
+    #[cfg(target_arch = "aarch64")]
+    {
+        use std::arch::is_aarch64_feature_detected as has;
+        if has!("neon") {
+            want.push("i8_gemm_4x8c4_neon");
+            if has!("dotprod") {
+                want.push("i8_gemm_8x8c4_dotprod");
+            }
+            if has!("i8mm") {
+                want.push("i8_gemm_8x8c8_i8mm");
+            }
+        }
+        if std::env::var("STAIRNET_EXPECT_ARM").is_ok_and(|f| f.contains("i8mm")) {
+            assert!(want.contains(&"i8_gemm_8x8c8_i8mm"), "i8mm expected but not detected");
+        }
+    }
     println!("variants run: {ran:?}");
     assert_eq!(ran, want, "variants run vs variants this CPU supports");
     assert_eq!(ran, supported());
@@ -722,13 +738,19 @@ fn qgemm_all_supported_variants_exercised() {
         assert!(ran.contains(&"i8_gemm_6x64c4_avx512vnni"), "AVX-512 VNNI expected but not run");
     }
     let w = vec![1i8; 6];
-    let best = PackedQB::pack(Isa::Avx512, 2, 3, &w);
+    let best = PackedQB::pack(Isa::All, 2, 3, &w);
     let default = want.iter().rev().find(|n| !n.ends_with("_amx")).unwrap();
     assert_eq!(best.variant().name, *default, "pack picks the fastest supported non-AMX variant");
     assert_eq!(PackedQB::pack(Isa::Scalar, 2, 3, &w).variant().name, "i8_gemm_1x1_scalar");
     assert_eq!(PackedQB::pack(Isa::Wide, 2, 3, &w).variant().name, "i8_gemm_1x1_scalar");
     let capped = PackedQB::pack(Isa::Avx2, 2, 3, &w).variant().isa;
     assert!(capped <= Isa::Avx2);
+    // The cap "NEON without dotprod" keeps the plain NEON kernel on any aarch64 CPU.
+    let neon = Isa::Wide.with(stairnet_ops::isa::Feature::Neon);
+    let capped = PackedQB::pack(neon, 2, 3, &w).variant();
+    assert!(capped.isa <= neon);
+    #[cfg(target_arch = "aarch64")]
+    assert_eq!(capped.name, "i8_gemm_4x8c4_neon");
 }
 
 #[test]

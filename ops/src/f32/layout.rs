@@ -8,6 +8,7 @@
 //! the (auto-vectorised) loop; inside MobileNetV2 runs, data cold, 34 us against 47 us for the
 //! loop with an earlier version of this kernel (it is bound by memory: 1.2 MB moved).
 
+#[cfg(target_arch = "x86_64")]
 use crate::isa::Level;
 use crate::Isa;
 

@@ -90,6 +90,29 @@ pub fn assert_detection_matches_cpu() {
         };
         assert_eq!(Isa::detect(), expect, "Isa::detect() disagrees with the CPU's feature flags");
     }
+    #[cfg(target_arch = "aarch64")]
+    {
+        use stairnet_ops::isa::Feature;
+        let raw = [
+            (std::arch::is_aarch64_feature_detected!("neon"), Feature::Neon),
+            (std::arch::is_aarch64_feature_detected!("dotprod"), Feature::Dotprod),
+            (std::arch::is_aarch64_feature_detected!("i8mm"), Feature::I8mm),
+        ];
+        let d = Isa::detect();
+        for (has, f) in raw {
+            // dotprod and i8mm count only together with NEON (detection nests them).
+            let want = has && (f == Feature::Neon || raw[0].0);
+            assert_eq!(d.has(f), want, "Isa::detect() disagrees with the CPU about {}", f.name());
+        }
+        // CI runs the aarch64 tests under qemu with chosen CPUs: STAIRNET_EXPECT_ARM names the
+        // features that CPU must show (`neon+dotprod+i8mm`, `neon`), so a qemu that ignores
+        // QEMU_CPU fails here instead of silently testing fewer variants.
+        if let Some(want) = std::env::var_os("STAIRNET_EXPECT_ARM") {
+            let want = want.into_string().expect("STAIRNET_EXPECT_ARM is not UTF-8");
+            let got: Vec<&str> = raw.iter().filter(|(_, f)| d.has(*f)).map(|(_, f)| f.name()).collect();
+            assert_eq!(got.join("+"), want, "STAIRNET_EXPECT_ARM={want} but the CPU shows {got:?}");
+        }
+    }
     // CI of stairnet runs on AVX-512 machines: make "this host has AVX-512" an explicit
     // expectation there so a VM that hides it fails loudly instead of skipping.
     if std::env::var_os("STAIRNET_EXPECT_AVX512").is_some() {

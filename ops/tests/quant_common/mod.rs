@@ -8,7 +8,7 @@ use stairnet_ops::Isa;
 /// The CPU's own flags (not the variants' checks) for the extra features a variant name
 /// implies: `vnni` kernels need AVX-512 VNNI and VBMI.
 pub fn expected_supported(name: &str, isa: Isa) -> bool {
-    if isa > Isa::detect() {
+    if !isa.is_supported() {
         return false;
     }
     #[cfg(target_arch = "x86_64")]

@@ -62,8 +62,8 @@
 //! formula of [`HybridEpilogue`] operation for operation, so results do not depend on the
 //! variant, on `m`, or on how a caller splits the rows of `A`/`C` across threads.
 
-// Off x86-64 only the scalar reference exists; the shared SIMD plumbing stays compiled.
-#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+// Off x86-64 and aarch64 only the scalar reference exists; the shared SIMD plumbing stays compiled.
+#![cfg_attr(not(any(target_arch = "x86_64", target_arch = "aarch64")), allow(dead_code))]
 
 use crate::quant::{AddParams, Requant};
 use crate::{Activation, Isa};
@@ -72,6 +72,8 @@ use crate::{Activation, Isa};
 mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 mod scalar;
 
 /// Descriptor of one int8 GEMM kernel variant: its name, the ISA it needs and its tile.
@@ -96,7 +98,7 @@ enum Impl {
     /// The scalar reference on a plain `[n, k]` copy of the weights.
     Scalar,
     /// The shared SIMD driver with these kernels.
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    #[cfg_attr(not(any(target_arch = "x86_64", target_arch = "aarch64")), allow(dead_code))]
     Simd(&'static Simd),
 }
 
@@ -126,7 +128,12 @@ pub static VARIANTS: &[QGemmVariant] =
     &[SCALAR, avx2::VARIANT_AVX2, avx2::VARIANT_AVXVNNI, avx512::VARIANT, avx512::VARIANT_AMX];
 
 /// All int8 GEMM variants, the scalar reference first. Tests and benches iterate this list.
-#[cfg(not(target_arch = "x86_64"))]
+#[cfg(target_arch = "aarch64")]
+pub static VARIANTS: &[QGemmVariant] =
+    &[SCALAR, neon::VARIANT_NEON, neon::VARIANT_DOTPROD, neon::VARIANT_I8MM];
+
+/// All int8 GEMM variants, the scalar reference first. Tests and benches iterate this list.
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
 pub static VARIANTS: &[QGemmVariant] = &[SCALAR];
 
 /// Looks a variant up by its name.
@@ -413,7 +420,18 @@ enum Layout {
     /// past `k` and past `n`): `nv` vectors of 8 int16 pairs; vector `v`, lane `c` holds
     /// `(w[j0 + 8v + c][2p], w[..][2p + 1])`. For `vpmaddwd` against a broadcast int16 pair of
     /// the activations, which the driver widens once per row block ([`Simd::widen`]).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     I16Pair,
+    /// Per panel of `w` columns and per K quad `q`: `w` groups of 4 signed bytes
+    /// `w[j][4q + t]` (`t = 0..4`), zero past `k` and past `n`. For aarch64 `sdot` (and the
+    /// plain NEON `smull`/`sadalp` kernel, which reads the same layout).
+    #[cfg_attr(not(target_arch = "aarch64"), allow(dead_code))]
+    Sdot,
+    /// Per panel of `w` columns and per K octet `o` (`k.div_ceil(8)` octets): `w / 2` column
+    /// pairs of 16 bytes, `w[j][8o..8o + 8]` then `w[j + 1][8o..8o + 8]`, zero past `k` and
+    /// past `n`. For aarch64 `smmla` (2x8 by 8x2 int8 blocks).
+    #[cfg_attr(not(target_arch = "aarch64"), allow(dead_code))]
+    I8mm,
 }
 
 /// The kernels and geometry of one SIMD variant.
@@ -462,12 +480,15 @@ struct PanelArgs {
     /// The packed panel (`k.div_ceil(4)` quads).
     b: *const u8,
     /// The block's rows widened to int16, `4 * k.div_ceil(4)` apart (`I16Pair` layout), or null.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     a16: *const i16,
     /// `-128 * rowsum` for each row of the block (VNNI layouts), or null.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     rowterm: *const i32,
     /// `col_sums[j0..]` (zero-padded to a multiple of 16 columns).
     colsum: *const i32,
     /// Scratch for one register tile's accumulators (owned by the driver, not aliased).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     acc: *mut AccBuf,
 }
 
@@ -511,17 +532,18 @@ fn panels(s: &Simd, n: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
     (0..n).step_by(w).map(move |j0| (j0, s.max_nv.min((n - j0).div_ceil(s.lanes))))
 }
 
-/// Bytes of packed `B` per column and K quad.
-fn quad_bytes(s: &Simd) -> usize {
+/// Bytes of packed `B` per column: K quads (octets for [`Layout::I8mm`]) x bytes per quad.
+fn col_bytes(s: &Simd, k: usize) -> usize {
     match s.layout {
-        Layout::Vnni => 4,
-        Layout::I16Pair => 8,
+        Layout::Vnni | Layout::Sdot => 4 * k.div_ceil(4),
+        Layout::I16Pair => 8 * k.div_ceil(4),
+        Layout::I8mm => 8 * k.div_ceil(8),
     }
 }
 
-/// Length of the packed layout: padded columns x K quads x bytes per quad.
+/// Length of the packed layout: padded columns x bytes per column, plus the variant's padding.
 fn packed_len(s: &Simd, n: usize, k: usize) -> usize {
-    n.div_ceil(s.lanes) * s.lanes * k.div_ceil(4) * quad_bytes(s) + s.pad
+    n.div_ceil(s.lanes) * s.lanes * col_bytes(s, k) + s.pad
 }
 
 fn pack_simd(s: &Simd, n: usize, k: usize, w: &[i8]) -> Vec<u8> {
@@ -530,7 +552,18 @@ fn pack_simd(s: &Simd, n: usize, k: usize, w: &[i8]) -> Vec<u8> {
     let get = |j: usize, kk: usize| if j < n && kk < k { w[j * k + kk] } else { 0 };
     for (j0, nv) in panels(s, n) {
         let pw = nv * s.lanes;
-        let base = j0 * kq * quad_bytes(s);
+        let base = j0 * col_bytes(s, k);
+        if s.layout == Layout::I8mm {
+            for o in 0..k.div_ceil(8) {
+                for c in 0..pw {
+                    for t in 0..8 {
+                        let at = base + o * pw * 8 + (c / 2) * 16 + (c % 2) * 8 + t;
+                        out[at] = get(j0 + c, 8 * o + t) as u8;
+                    }
+                }
+            }
+            continue;
+        }
         for q in 0..kq {
             match s.layout {
                 Layout::Vnni => {
@@ -545,6 +578,14 @@ fn pack_simd(s: &Simd, n: usize, k: usize, w: &[i8]) -> Vec<u8> {
                         }
                     }
                 }
+                Layout::Sdot => {
+                    for c in 0..pw {
+                        for t in 0..4 {
+                            out[base + q * pw * 4 + c * 4 + t] = get(j0 + c, 4 * q + t) as u8;
+                        }
+                    }
+                }
+                Layout::I8mm => unreachable!("packed above"),
                 Layout::I16Pair => {
                     for e in 0..2 {
                         for c in 0..pw {
@@ -566,6 +607,7 @@ fn pack_simd(s: &Simd, n: usize, k: usize, w: &[i8]) -> Vec<u8> {
 /// Rows of the row tile `t` when `m` rows are cut into `tiles` tiles of balanced height (the
 /// first `m % tiles` tiles are one row taller): `(first row, rows)`.
 #[inline]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 fn row_tile(m: usize, tiles: usize, t: usize) -> (usize, usize) {
     let (base, extra) = (m / tiles, m % tiles);
     (t * base + t.min(extra), base + usize::from(t < extra))
@@ -633,9 +675,9 @@ unsafe fn drive(s: &Simd, m: usize, a: *const i8, lda: usize, b: &PackedQB, out:
                 j0,
                 nv,
                 ncols: (nv * s.lanes).min(n - j0),
-                // The panel at j0 starts j0 * kq * quad_bytes into the packed data, whose length
+                // The panel at j0 starts j0 * col_bytes into the packed data, whose length
                 // packed_len covers every panel (checked by check_simd).
-                b: bp.wrapping_add(j0 * kq * quad_bytes(s)),
+                b: bp.wrapping_add(j0 * col_bytes(s, k)),
                 a16: if s.widen.is_some() { wide } else { std::ptr::null() },
                 rowterm: if flip { rowterm.as_ptr() } else { std::ptr::null() },
                 colsum: b.col_sums[j0..].as_ptr(),
