@@ -110,7 +110,12 @@ fn every_fixture_case_is_listed() {
 #[test]
 fn mobilenetv1_matches_pytorch_with_every_supported_isa() {
     let mut summary = Vec::new();
-    for isa in [Isa::Scalar, Isa::Wide, Isa::Avx2, Isa::Avx512] {
+    let mut isas = vec![Isa::Scalar, Isa::Wide, Isa::Avx2, Isa::Avx512];
+    // The CPU's whole set too: on aarch64 it selects the NEON kernels, which no level above does.
+    if !isas.contains(&Isa::detect()) {
+        isas.push(Isa::detect());
+    }
+    for isa in isas {
         if isa.is_supported() {
             for (case, weights) in CASES {
                 let e = check_case(case, weights, isa);

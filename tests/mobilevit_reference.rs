@@ -127,9 +127,17 @@ fn every_mobilevit_fixture_is_listed() {
 }
 
 #[test]
+fn mobilevit_matches_timm_with_the_best_kernels() {
+    for (case, weights) in CASES {
+        check_case(case, *weights, Isa::detect());
+    }
+}
+
+/// The other supported levels (the CPU's own set is the test above).
+#[test]
 fn mobilevit_matches_timm_with_every_supported_isa() {
     for isa in [Isa::Scalar, Isa::Wide, Isa::Avx2, Isa::Avx512] {
-        if isa.is_supported() {
+        if isa.is_supported() && isa != Isa::detect() {
             for (case, weights) in CASES {
                 check_case(case, *weights, isa);
             }

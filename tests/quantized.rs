@@ -18,8 +18,15 @@ fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
 }
 
+/// The levels this CPU supports, and its whole feature set (NEON, dotprod, i8mm on aarch64;
+/// the VNNI extensions on x86), whose int8 kernels the levels alone would not select.
 fn isas() -> Vec<Isa> {
-    [Isa::Scalar, Isa::Avx2, Isa::Avx512].into_iter().filter(|i| i.is_supported()).collect()
+    let mut isas: Vec<Isa> =
+        [Isa::Scalar, Isa::Avx2, Isa::Avx512].into_iter().filter(|i| i.is_supported()).collect();
+    if !isas.contains(&Isa::detect()) {
+        isas.push(Isa::detect());
+    }
+    isas
 }
 
 fn load(case: &str, isa: Isa) -> (Arc<Model>, WeightFile) {

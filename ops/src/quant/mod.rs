@@ -17,5 +17,7 @@ pub mod pool;
 pub mod quantize;
 pub mod requant;
 pub mod softmax;
+#[cfg(target_arch = "aarch64")]
+pub(crate) mod vreq_neon;
 
 pub use requant::{AddParams, QuantParams, Requant, Rounding};

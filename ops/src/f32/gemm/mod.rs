@@ -36,6 +36,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 pub mod avx2;
 pub mod avx512;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 pub mod scalar;
 pub mod wide;
 
@@ -104,12 +106,28 @@ impl GemmVariant {
 }
 
 /// All GEMM variants, reference first. Tests and benches iterate this list.
+#[cfg(not(target_arch = "aarch64"))]
 pub static VARIANTS: &[GemmVariant] =
     &[scalar::VARIANT, wide::VARIANT, avx2::VARIANT_6X16, avx512::VARIANT_8X32, avx512::VARIANT_12X32];
 
-/// The variant [`PackedB::pack`] picks for each ISA level (the fastest measured one).
+/// All GEMM variants, reference first. Tests and benches iterate this list (the x86 entries
+/// stay listed, never supported here, so that their names are known everywhere).
+#[cfg(target_arch = "aarch64")]
+pub static VARIANTS: &[GemmVariant] = &[
+    scalar::VARIANT,
+    wide::VARIANT,
+    avx2::VARIANT_6X16,
+    avx512::VARIANT_8X32,
+    avx512::VARIANT_12X32,
+    neon::VARIANT,
+];
+
+/// The variant [`PackedB::pack`] picks for each ISA level (the fastest measured one); at the
+/// `Wide` level, the NEON tile where the set has NEON (aarch64).
 fn default_variant(isa: Isa) -> &'static GemmVariant {
     match isa.level() {
+        #[cfg(target_arch = "aarch64")]
+        Level::Wide if isa.has(crate::isa::Feature::Neon) => &VARIANTS[5],
         Level::Scalar => &VARIANTS[0],
         Level::Wide => &VARIANTS[1],
         Level::Avx2 => &VARIANTS[2],

@@ -19,6 +19,9 @@
 //! the bias correction `−zp_in · Σ w` (computed per call from the per-channel weight sums)
 //! cancels. The per-channel `Σ |w|` bound the accumulators (`|acc| ≤ |bias| + 255 Σ |w|`),
 //! which decides where the AVX-512 kernel may use its faster requantisation forms.
+//!
+//! On aarch64, `i8_dwconv_c8_neon` (8 channels per vector, `rgroup` 1) skips the padded taps
+//! like the reference instead of correcting the bias (see its module).
 
 use crate::f32::dwconv::DwShape;
 use crate::quant::Requant;
@@ -27,6 +30,8 @@ use std::ops::Range;
 
 pub mod avx2;
 pub mod avx512vnni;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 pub mod scalar;
 pub(crate) mod vreq;
 
@@ -63,7 +68,13 @@ impl QDwVariant {
 }
 
 /// All int8 depthwise variants, reference first. Tests and benches iterate this list.
+#[cfg(not(target_arch = "aarch64"))]
 pub static VARIANTS: &[QDwVariant] = &[scalar::VARIANT, avx2::VARIANT, avx512vnni::VARIANT];
+
+/// All int8 depthwise variants, reference first. Tests and benches iterate this list (the x86
+/// entries are listed, and never supported, so that their names stay known everywhere).
+#[cfg(target_arch = "aarch64")]
+pub static VARIANTS: &[QDwVariant] = &[scalar::VARIANT, avx2::VARIANT, avx512vnni::VARIANT, neon::VARIANT];
 
 /// Depthwise int8 weights packed for one variant (layout in the module docs), with the
 /// per-channel weight sums the zero-point correction uses.
