@@ -12,6 +12,8 @@
 //! the `Wide` level, so a fused epilogue and a separate SiLU pass give the same bits).
 //!
 //! Not measured on ARM hardware (none available); correctness under qemu.
+// Register tiles are indexed by row and vector together (acc[i][v], a[i], b[v]).
+#![allow(clippy::needless_range_loop)]
 
 use super::{drive, pack_panels, panels_len, Call, GemmVariant, Geom, Region, TileArgs};
 use crate::isa::Feature;

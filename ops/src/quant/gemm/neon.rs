@@ -24,6 +24,8 @@
 //!
 //! No ARM hardware was available: correctness is checked under qemu (`-cpu max` and
 //! `cortex-a72`), speed is not measured (see README "Building for ARM").
+// Register tiles are indexed by row and vector together (acc[i][v], a[i], b[v]).
+#![allow(clippy::needless_range_loop)]
 
 use super::{HybridEpilogue, Impl, Layout, Out, PanelArgs, QAdd, QEpilogue, QGemmVariant, Simd};
 use crate::isa::Feature;
@@ -406,8 +408,8 @@ unsafe fn panel_mmla(p: &PanelArgs, out: &Out) {
 /// See [`super::PanelFn`]; `tile` is safe to call on this panel.
 unsafe fn run_panel(p: &PanelArgs, out: &Out, mr: usize, tile: TileFn) {
     let mut t: Tile = [[0; NR]; MR];
-    match out {
-        &Out::Q8 { c, ldc, ep } => {
+    match *out {
+        Out::Q8 { c, ldc, ep } => {
             let cols = QCols::new(p, ep);
             let mut r = 0;
             while r < p.rows {
@@ -424,7 +426,7 @@ unsafe fn run_panel(p: &PanelArgs, out: &Out, mr: usize, tile: TileFn) {
                 r += h;
             }
         }
-        &Out::F32 { c, ldc, ep } => {
+        Out::F32 { c, ldc, ep } => {
             let cols = FCols::new(p, ep);
             let mut r = 0;
             while r < p.rows {
