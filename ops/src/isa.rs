@@ -133,7 +133,8 @@ impl Isa {
     }
 
     /// The cap a user names: `scalar`, `wide`, `avx2` (everything but AVX-512), `avx512` or
-    /// `native` (everything); `None` for anything else.
+    /// `native` (everything), and on aarch64's side `neon` (NEON without dotprod and i8mm) and
+    /// `dotprod` (NEON and dotprod, without i8mm); `None` for anything else.
     pub fn from_suffix(s: &str) -> Option<Isa> {
         let avx512_family = Feature::Avx512 as u32
             | Feature::Avx512Vnni as u32
@@ -144,6 +145,8 @@ impl Isa {
             "wide" => Some(Isa::Wide),
             "avx2" => Some(Isa(Isa::All.0 & !avx512_family)),
             "avx512" | "native" => Some(Isa::All),
+            "neon" => Some(Isa::Wide.with(Feature::Neon)),
+            "dotprod" => Some(Isa::Wide.with(Feature::Neon).with(Feature::Dotprod)),
             _ => None,
         }
     }
@@ -267,6 +270,10 @@ mod tests {
         assert_eq!(Isa::from_suffix("avx512"), Some(Isa::All));
         assert_eq!(Isa::from_suffix("scalar"), Some(Isa::Scalar));
         assert_eq!(Isa::from_suffix("sse9"), None);
+        let neon = Isa::from_suffix("neon").unwrap();
+        assert!(neon.has(Feature::Neon) && !neon.has(Feature::Dotprod) && !neon.has(Feature::I8mm));
+        let dot = Isa::from_suffix("dotprod").unwrap();
+        assert!(neon < dot && dot.has(Feature::Dotprod) && !dot.has(Feature::I8mm));
         for l in ["scalar", "wide", "avx2", "avx512"] {
             assert_eq!(Isa::from_suffix(l).unwrap().intersect(Isa::Avx512).suffix(), l);
         }

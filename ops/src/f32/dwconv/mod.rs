@@ -22,6 +22,8 @@ use std::ops::Range;
 
 pub mod avx2;
 pub mod avx512;
+#[cfg(target_arch = "aarch64")]
+mod neon;
 pub mod scalar;
 pub mod wide;
 
@@ -58,10 +60,21 @@ impl DwVariant {
 }
 
 /// All depthwise variants, reference first. Tests and benches iterate this list.
+#[cfg(not(target_arch = "aarch64"))]
 pub static VARIANTS: &[DwVariant] = &[scalar::VARIANT, wide::VARIANT, avx2::VARIANT, avx512::VARIANT];
 
+/// All depthwise variants, reference first. Tests and benches iterate this list (the x86
+/// entries stay listed, never supported here).
+#[cfg(target_arch = "aarch64")]
+pub static VARIANTS: &[DwVariant] =
+    &[scalar::VARIANT, wide::VARIANT, avx2::VARIANT, avx512::VARIANT, neon::VARIANT];
+
+/// The variant [`PackedDw::pack`] picks: by level, and at the `Wide` level the NEON kernel
+/// where the set has NEON (aarch64).
 fn default_variant(isa: Isa) -> &'static DwVariant {
     match isa.level() {
+        #[cfg(target_arch = "aarch64")]
+        Level::Wide if isa.has(crate::isa::Feature::Neon) => &VARIANTS[4],
         Level::Scalar => &VARIANTS[0],
         Level::Wide => &VARIANTS[1],
         Level::Avx2 => &VARIANTS[2],
