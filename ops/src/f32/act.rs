@@ -610,6 +610,7 @@ pub(crate) struct Post<'a> {
     /// The epilogue's activation.
     pub(crate) act: Activation,
     /// The multiplier, indexed by channel.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // read by the x86 kernels
     pub(crate) scale: Option<&'a [f32]>,
 }
 
@@ -623,6 +624,7 @@ impl<'a> Post<'a> {
     ///
     /// # Panics
     /// If `at` is past the multiplier's end.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // used by the x86 kernels
     pub(crate) fn scale_at(&self, at: usize) -> *const f32 {
         self.scale.map_or(std::ptr::null(), |s| s[at..].as_ptr())
     }

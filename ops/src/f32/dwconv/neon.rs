@@ -5,8 +5,8 @@
 //! loaded once per row into registers (3x3: 18 of the 32 vector registers) and the interior
 //! pixels computed two at a time without bounds checks (four independent FMA chains); border
 //! pixels take the same taps in the same order with a bounds check. Per element: the FMA chain
-//! over the in-bounds taps in `(ky, kx)` order from zero, `+ bias`, the clamp, then SiLU (the
-//! `Wide` level's [`crate::f32::silu::silu_wide`]), so any row split gives the same bits. The
+//! over the in-bounds taps in `(ky, kx)` order from zero, `+ bias`, the clamp, then a non-clamp
+//! activation (the `Wide` level's) and the multiplier, so any row split gives the same bits. The
 //! channel tail (fewer than 8 left) loads and stores through a stack copy.
 //!
 //! The epilogue is one small function, [`finish`]. Not measured on ARM hardware (none
@@ -33,16 +33,16 @@ unsafe fn run(
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
     // SAFETY: forwarded preconditions; each arm's constants equal the shape's kh, kw.
     unsafe {
         match (s.kh, s.kw) {
-            (3, 3) => body::<3, 3, 9>(s, input, w, bias, act, silu, out, rows),
-            (5, 5) => body::<5, 5, 25>(s, input, w, bias, act, silu, out, rows),
-            _ => body::<0, 0, 0>(s, input, w, bias, act, silu, out, rows),
+            (3, 3) => body::<3, 3, 9>(s, input, w, bias, act, scale, out, rows),
+            (5, 5) => body::<5, 5, 25>(s, input, w, bias, act, scale, out, rows),
+            _ => body::<0, 0, 0>(s, input, w, bias, act, scale, out, rows),
         }
     }
 }
@@ -88,21 +88,34 @@ unsafe fn store(p: *mut f32, n: usize, y: V8) {
     }
 }
 
-/// `acc + bias`, the clamp to `[lo, hi]` (compare-and-select keeps NaN, as `Activation::apply`),
-/// then SiLU if asked.
+/// `acc + bias`, the clamp stage `[lo, hi]` (compare-and-select keeps NaN, as
+/// `Activation::apply`), then (with `post`) a non-clamp activation at the `Wide` level and the
+/// per-channel multiplier `sv`.
 #[inline(always)]
-fn finish(acc: V8, bias: V8, lo: float32x4_t, hi: float32x4_t, silu: bool) -> V8 {
+fn finish(
+    acc: V8,
+    bias: V8,
+    lo: float32x4_t,
+    hi: float32x4_t,
+    post: Option<Activation>,
+    sv: Option<V8>,
+) -> V8 {
     // SAFETY: register-only NEON operations and loads/stores of a local array.
     unsafe {
         let mut y = [vaddq_f32(acc[0], bias[0]), vaddq_f32(acc[1], bias[1])];
-        for v in &mut y {
+        for (h, v) in y.iter_mut().enumerate() {
             *v = vbslq_f32(vcltq_f32(*v, lo), lo, *v);
             *v = vbslq_f32(vcgtq_f32(*v, hi), hi, *v);
-            if silu {
-                let mut a = [0.0f32; 4];
-                vst1q_f32(a.as_mut_ptr(), *v);
-                let a = a.map(crate::f32::silu::silu_wide);
-                *v = vld1q_f32(a.as_ptr());
+            if let Some(act) = post {
+                if !act.is_clamp() {
+                    let mut a = [0.0f32; 4];
+                    vst1q_f32(a.as_mut_ptr(), *v);
+                    let a = a.map(|x| crate::f32::act::apply_wide(act, x));
+                    *v = vld1q_f32(a.as_ptr());
+                }
+                if let Some(s) = sv {
+                    *v = vmulq_f32(*v, s[h]);
+                }
             }
         }
         y
@@ -131,7 +144,7 @@ unsafe fn body<const KH: usize, const KW: usize, const TAPS: usize>(
     w: &PackedDw,
     bias: &[f32],
     act: Activation,
-    silu: bool,
+    scale: Option<&[f32]>,
     out: &mut [f32],
     rows: Range<usize>,
 ) {
@@ -150,6 +163,7 @@ unsafe fn body<const KH: usize, const KW: usize, const TAPS: usize>(
         let zero = vdupq_n_f32(0.0);
         let (lo, hi) = act.bounds();
         let (lo, hi) = (vdupq_n_f32(lo), vdupq_n_f32(hi));
+        let post = crate::f32::act::Post::new(act, scale).map(|p| p.act);
         let mut fixed = [[zero; 2]; TAPS];
         if KH == 0 {
             heap.resize(taps, [zero; 2]);
@@ -166,6 +180,7 @@ unsafe fn body<const KH: usize, const KW: usize, const TAPS: usize>(
                 }
                 let wv: &[V8] = wv;
                 let bv = load(bp.add(ch), n);
+                let sv = scale.map(|m| load(m.as_ptr().add(ch), n));
                 let px = |iy: usize, ix: usize| ip.add((iy * s.w + ix) * c + ch);
                 let dst = |ox: usize| op.add((ri * s.ow + ox) * c + ch);
                 let mut ox = 0;
@@ -182,8 +197,8 @@ unsafe fn body<const KH: usize, const KW: usize, const TAPS: usize>(
                                 fma(&mut a1, load(px(iy + ky, ix + s.sw + kx), n), wt);
                             }
                         }
-                        store(dst(ox), n, finish(a0, bv, lo, hi, silu));
-                        store(dst(ox + 1), n, finish(a1, bv, lo, hi, silu));
+                        store(dst(ox), n, finish(a0, bv, lo, hi, post, sv));
+                        store(dst(ox + 1), n, finish(a1, bv, lo, hi, post, sv));
                         ox += 2;
                         continue;
                     }
@@ -201,7 +216,7 @@ unsafe fn body<const KH: usize, const KW: usize, const TAPS: usize>(
                             fma(&mut a, load(px(iy as usize, ix as usize), n), wv[ky * kw + kx]);
                         }
                     }
-                    store(dst(ox), n, finish(a, bv, lo, hi, silu));
+                    store(dst(ox), n, finish(a, bv, lo, hi, post, sv));
                     ox += 1;
                 }
             }

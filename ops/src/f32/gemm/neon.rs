@@ -7,9 +7,10 @@
 //! registers. K tails (`kc % 4`) broadcast one value per row. Each element is one FMA chain
 //! over `k` in order, whatever tile covers it, so results do not depend on the row split.
 //!
-//! The epilogue (bias, residual, clamp, SiLU) is [`epilogue`], one small function. SiLU is the
-//! `Wide` level's [`crate::f32::silu::silu_wide`] per element (the NEON variant is selected at
-//! the `Wide` level, so a fused epilogue and a separate SiLU pass give the same bits).
+//! The epilogue (bias, residual, clamp, activation, multiplier) is [`epilogue`], one small
+//! function. Non-clamp activations are the `Wide` level's (`f32::act::apply_wide`) per element:
+//! the NEON variant is selected at the `Wide` level, so a fused epilogue and a separate
+//! activation pass give the same bits.
 //!
 //! Not measured on ARM hardware (none available); correctness under qemu.
 // Register tiles are indexed by row and vector together (acc[i][v], a[i], b[v]).
@@ -113,13 +114,14 @@ unsafe fn store<const NV: usize>(p: *mut f32, ncols: usize, x: &[float32x4_t; NV
     }
 }
 
-/// The fused epilogue of one row: `+ bias`, `+ residual`, clamp to `[lo, hi]` (NaN kept, as
-/// `Activation::apply`), then SiLU if asked.
+/// The fused epilogue of one row: `+ bias`, `+ residual`, the clamp stage `[lo, hi]` (NaN
+/// kept, as `Activation::apply`), then a non-clamp activation and the per-column multiplier.
 #[inline(always)]
 fn epilogue<const NV: usize>(
     mut y: [float32x4_t; NV],
     bias: Option<&[float32x4_t; NV]>,
     res: Option<[float32x4_t; NV]>,
+    scale: Option<&[float32x4_t; NV]>,
     t: &TileArgs,
 ) -> [float32x4_t; NV] {
     // SAFETY: register-only NEON operations.
@@ -136,11 +138,18 @@ fn epilogue<const NV: usize>(
             // Compare-and-select keeps NaN (the comparisons are false).
             x = vbslq_f32(vcltq_f32(x, lo), lo, x);
             x = vbslq_f32(vcgtq_f32(x, hi), hi, x);
-            if t.silu {
-                let mut a = [0.0f32; 4];
-                vst1q_f32(a.as_mut_ptr(), x);
-                let a = a.map(crate::f32::silu::silu_wide);
-                x = vld1q_f32(a.as_ptr());
+            if t.post {
+                // The `Wide` level's activation (the bits of `apply_inplace_isa` there), then
+                // the per-column multiplier.
+                if !t.act.is_clamp() {
+                    let mut a = [0.0f32; 4];
+                    vst1q_f32(a.as_mut_ptr(), x);
+                    let a = a.map(|v| crate::f32::act::apply_wide(t.act, v));
+                    x = vld1q_f32(a.as_ptr());
+                }
+                if let Some(s) = scale {
+                    x = vmulq_f32(x, s[v]);
+                }
             }
             y[v] = x;
         }
@@ -204,9 +213,10 @@ unsafe fn tile_m<const R: usize, const NV: usize>(t: &TileArgs) {
             return;
         }
         let bias = (!t.bias.is_null()).then(|| load::<NV>(t.bias, nc));
+        let scale = (!t.scale.is_null()).then(|| load::<NV>(t.scale, nc));
         for (i, x) in acc.iter().enumerate() {
             let res = (!t.res.is_null()).then(|| load::<NV>(t.res.add(i * t.ldr), nc));
-            let y = epilogue(*x, bias.as_ref(), res, t);
+            let y = epilogue(*x, bias.as_ref(), res, scale.as_ref(), t);
             store::<NV>(t.c.add(i * t.ldc), nc, &y);
         }
     }

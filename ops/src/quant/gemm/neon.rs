@@ -594,22 +594,17 @@ impl<'a> FCols<'a> {
     }
 }
 
-/// [`Activation::apply`] on 4 lanes, with its NaN and `−0.0` behaviour (selects, not
-/// `fmax`, which would turn `−0.0` into `+0.0`).
+/// [`Activation::apply`] on 4 lanes for the clamp activations (the only ones `qgemm_f32`
+/// accepts), with its NaN and `−0.0` behaviour (selects, not `fmax`, which would turn `−0.0`
+/// into `+0.0`).
 #[inline(always)]
 fn act(x: float32x4_t, a: Activation) -> float32x4_t {
+    let (lo, hi) = a.bounds();
     // SAFETY: register-only NEON operations.
     unsafe {
-        let zero = vdupq_n_f32(0.0);
-        match a {
-            Activation::None => x,
-            Activation::Relu => vbslq_f32(vcltq_f32(x, zero), zero, x),
-            Activation::Relu6 => {
-                let six = vdupq_n_f32(6.0);
-                let x = vbslq_f32(vcltq_f32(x, zero), zero, x);
-                vbslq_f32(vcgtq_f32(x, six), six, x)
-            }
-        }
+        let (lo, hi) = (vdupq_n_f32(lo), vdupq_n_f32(hi));
+        let x = vbslq_f32(vcltq_f32(x, lo), lo, x);
+        vbslq_f32(vcgtq_f32(x, hi), hi, x)
     }
 }
 
