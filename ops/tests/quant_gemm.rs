@@ -760,7 +760,7 @@ fn pack_metadata() {
     for v in VARIANTS {
         assert_eq!(variant_by_name(v.name).map(|x| x.name), Some(v.name));
         let Some(pb) = PackedQB::pack_variant(v, 2, 3, &w) else { continue };
-        assert_eq!((pb.n, pb.k, pb.isa), (2, 3, v.isa));
+        assert_eq!((pb.n(), pb.k(), pb.variant().isa), (2, 3, v.isa));
         assert_eq!(pb.col_sums(), &[6, -127]);
         assert_eq!(pb.variant().name, v.name);
         // x = [1, 1, 1] - zp 0, bias 0, identity requant: [6, -127] -> clamped to int8.

@@ -62,7 +62,7 @@ pub struct HybridWeights {
 impl HybridWeights {
     /// Bytes in memory: int8 weights and f32 scales.
     pub fn bytes(&self) -> usize {
-        self.packed.k * self.packed.n + 4 * self.w_scale.len()
+        self.packed.k() * self.packed.n() + 4 * self.w_scale.len()
     }
 }
 
@@ -81,9 +81,9 @@ impl ConvWeights {
     /// is the same on every run).
     pub fn bytes(&self) -> usize {
         match self {
-            ConvWeights::Pointwise(p) => 4 * (p.data.len() - p.offset()),
-            ConvWeights::Depthwise(p) => 4 * p.data.len(),
-            ConvWeights::General(p) => 4 * p.data.len(),
+            ConvWeights::Pointwise(p) => p.bytes(),
+            ConvWeights::Depthwise(p) => p.bytes(),
+            ConvWeights::General(p) => p.bytes(),
             ConvWeights::Hybrid(h) => h.bytes(),
         }
     }

@@ -74,11 +74,7 @@ impl OpDef for Dense {
     }
 
     fn packed_bytes(&self) -> usize {
-        4 * self.bias.len()
-            + self
-                .hybrid
-                .as_ref()
-                .map_or(4 * (self.weights.data.len() - self.weights.offset()), |h| h.bytes())
+        4 * self.bias.len() + self.hybrid.as_ref().map_or(self.weights.bytes(), |h| h.bytes())
     }
 
     fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {

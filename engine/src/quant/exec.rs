@@ -163,7 +163,7 @@ fn run_step8(
         ) => {
             let m = *m;
             let QWeights::Gemm8(b) = &l.weights else { return Err(mismatch(node, g)) };
-            let (k, nn) = (b.k, b.n);
+            let (k, nn) = (b.k(), b.n());
             for_rows(pool, threads, 1, m, nn, gemm_row_align(m, threads, QGEMM_ROW_ALIGN), out, |rows, o| {
                 let add = match (&l.add, res) {
                     (Some(p), Some(r)) => {
@@ -228,7 +228,7 @@ fn run_step16(
         ) => {
             let m = *m;
             let QWeights::Gemm16(b) = &l.weights else { return Err(mismatch(node, g)) };
-            let (k, nn) = (b.k, b.n);
+            let (k, nn) = (b.k(), b.n());
             for_rows(pool, threads, 1, m, nn, gemm_row_align(m, threads, QGEMM_ROW_ALIGN), out, |rows, o| {
                 let add = match (&l.add, res) {
                     (Some(p), Some(r)) => {

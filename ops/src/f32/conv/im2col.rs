@@ -6,7 +6,7 @@
 //! Row `(oy, ox)` of the im2col matrix holds the `kh * kw * cin` input values under the kernel
 //! in `(ky, kx, ci)` order, zeros for taps in the padding; the weight matrix row
 //! `(ky * kw + kx) * cin + ci` matches it (this is the reference's `[k, cout]` layout, kept in
-//! [`PackedConv::data`] and packed once more into a [`gemm::PackedB`] for the GEMM kernel).
+//! `PackedConv`'s weights and packed once more into a [`gemm::PackedB`] for the GEMM kernel).
 //!
 //! Why it wins for larger `cin`: the direct kernels broadcast one input value per FMA pair and
 //! keep only 4 pixels x 2 registers of accumulators, and the 3x3 MobileViT layers use 48..80

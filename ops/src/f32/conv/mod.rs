@@ -162,20 +162,20 @@ pub struct ConvShape {
 #[derive(Clone, Debug)]
 pub struct PackedConv {
     /// Output channels.
-    pub cout: usize,
+    pub(crate) cout: usize,
     /// Input channels per group.
-    pub cin_g: usize,
+    pub(crate) cin_g: usize,
     /// Kernel rows.
-    pub kh: usize,
+    pub(crate) kh: usize,
     /// Kernel columns.
-    pub kw: usize,
+    pub(crate) kw: usize,
     /// The ISA of the variant this buffer was packed for (informational: dispatch uses the
     /// variant recorded by the constructor).
-    pub isa: Isa,
+    pub(crate) isa: Isa,
     /// Packed values. The im2col variants' `groups == 1` path runs from a second copy packed
     /// for the GEMM (private, about the same size again), built by the constructor, so changes
     /// to `data` after packing do not reach it.
-    pub data: Vec<f32>,
+    pub(crate) data: Vec<f32>,
     variant: &'static ConvVariant,
     /// `data` as a `[kh * kw * cin_g, cout]` GEMM operand (im2col variants only).
     gemm: Option<PackedB>,
@@ -251,6 +251,16 @@ impl PackedConv {
             gemm_rows,
             act_isa: v.isa,
         })
+    }
+
+    /// Bytes of the packed filters.
+    pub fn bytes(&self) -> usize {
+        4 * self.data.len()
+    }
+
+    /// The instruction-set level these weights were packed for.
+    pub fn isa(&self) -> Isa {
+        self.isa
     }
 
     /// The variant whose layout this buffer holds.

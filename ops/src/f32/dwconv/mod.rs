@@ -112,16 +112,16 @@ pub struct DwShape {
 #[derive(Clone, Debug)]
 pub struct PackedDw {
     /// Channels.
-    pub c: usize,
+    pub(crate) c: usize,
     /// Kernel rows.
-    pub kh: usize,
+    pub(crate) kh: usize,
     /// Kernel columns.
-    pub kw: usize,
+    pub(crate) kw: usize,
     /// The ISA of the variant this buffer was packed for (informational: dispatch uses the
     /// variant recorded by the constructor).
-    pub isa: Isa,
+    pub(crate) isa: Isa,
     /// Packed values.
-    pub data: Vec<f32>,
+    pub(crate) data: Vec<f32>,
     variant: &'static DwVariant,
 }
 
@@ -163,6 +163,16 @@ impl PackedDw {
             }
         }
         Some(PackedDw { c, kh, kw, isa: v.isa, data, variant: v })
+    }
+
+    /// Bytes of the packed filters.
+    pub fn bytes(&self) -> usize {
+        4 * self.data.len()
+    }
+
+    /// The instruction-set level these weights were packed for.
+    pub fn isa(&self) -> Isa {
+        self.isa
     }
 
     /// The variant whose layout this buffer holds.

@@ -144,15 +144,15 @@ pub fn variant_by_name(name: &str) -> Option<&'static GemmVariant> {
 #[derive(Debug)]
 pub struct PackedB {
     /// Reduction length.
-    pub k: usize,
+    pub(crate) k: usize,
     /// Output columns.
-    pub n: usize,
+    pub(crate) n: usize,
     /// The ISA of the variant this buffer was packed for (informational: dispatch uses the
     /// variant recorded by the constructor, so this field cannot select a wrong layout).
-    pub isa: Isa,
+    pub(crate) isa: Isa,
     /// Packed values; the layout is private to the variant (it starts `offset()` values in,
     /// at a 64-byte boundary, so that panel rows do not straddle cache lines).
-    pub data: Vec<f32>,
+    pub(crate) data: Vec<f32>,
     variant: &'static GemmVariant,
     off: usize,
 }
@@ -203,6 +203,21 @@ impl PackedB {
     pub fn pack_nk(isa: Isa, n: usize, k: usize, w: &[f32]) -> PackedB {
         assert_eq!(w.len(), k * n, "PackedB::pack_nk: w has the wrong length");
         PackedB::pack(isa, k, n, &transpose_nk(n, k, w))
+    }
+
+    /// Reduction length `k`.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Columns `n`.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Bytes of the packed panels (alignment padding not counted).
+    pub fn bytes(&self) -> usize {
+        4 * (self.data.len() - self.offset())
     }
 
     /// The variant whose layout this buffer holds and whose kernel [`gemm`] will run.

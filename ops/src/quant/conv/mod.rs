@@ -67,13 +67,13 @@ pub static VARIANTS: &[QConvVariant] = &[scalar::VARIANT, avx2::VARIANT, avx512v
 #[derive(Clone, Debug)]
 pub struct PackedQConv {
     /// Output channels.
-    pub cout: usize,
+    pub(crate) cout: usize,
     /// Input channels.
-    pub cin: usize,
+    pub(crate) cin: usize,
     /// Kernel rows.
-    pub kh: usize,
+    pub(crate) kh: usize,
     /// Kernel columns.
-    pub kw: usize,
+    pub(crate) kw: usize,
     data: Vec<i8>,
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     wsum: Vec<i32>,

@@ -81,11 +81,11 @@ pub static VARIANTS: &[QDwVariant] = &[scalar::VARIANT, avx2::VARIANT, avx512vnn
 #[derive(Clone, Debug)]
 pub struct PackedQDw {
     /// Channels.
-    pub c: usize,
+    pub(crate) c: usize,
     /// Kernel rows.
-    pub kh: usize,
+    pub(crate) kh: usize,
     /// Kernel columns.
-    pub kw: usize,
+    pub(crate) kw: usize,
     data: Vec<i8>,
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     wsum: Vec<i32>,

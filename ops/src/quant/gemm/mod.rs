@@ -164,12 +164,12 @@ fn best_variant(isa: Isa) -> &'static QGemmVariant {
 #[derive(Debug)]
 pub struct PackedQB {
     /// Reduction length (input channels).
-    pub k: usize,
+    pub(crate) k: usize,
     /// Output columns (output channels).
-    pub n: usize,
+    pub(crate) n: usize,
     /// The ISA level of the variant this buffer was packed for (informational: dispatch uses
     /// the recorded variant, so this field cannot select a wrong layout).
-    pub isa: Isa,
+    pub(crate) isa: Isa,
     /// Packed bytes; the layout is private to the variant and starts at `off`, 64-byte aligned.
     data: Vec<u8>,
     off: usize,
@@ -224,6 +224,21 @@ impl PackedQB {
         }
         let (data, off) = aligned_copy(&packed);
         Some(PackedQB { k, n, isa: v.isa, data, off, col_sums, variant: v })
+    }
+
+    /// Reduction length `k`.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Columns `n`.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// The instruction-set level these weights were packed for.
+    pub fn isa(&self) -> Isa {
+        self.isa
     }
 
     /// The variant whose layout this buffer holds and whose kernel [`qgemm`] will run.

@@ -185,9 +185,9 @@ pub fn variant_by_name(name: &str) -> Option<&'static Q16Variant> {
 #[derive(Clone, Debug)]
 pub struct PackedQB16 {
     /// Reduction length.
-    pub k: usize,
+    pub(crate) k: usize,
     /// Output columns.
-    pub n: usize,
+    pub(crate) n: usize,
     /// Pairs accumulated in int32 before widening ([`PAIRS_PER_BLOCK`] or
     /// [`PAIRS_PER_BLOCK_ANY_I8`]).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
@@ -221,6 +221,16 @@ impl PackedQB16 {
         let (w8, w16) =
             if v.nr == 1 { (w.to_vec(), Vec::new()) } else { (Vec::new(), pack_panels(v.nr, n, k, w)) };
         Some(PackedQB16 { k, n, kb, w8, w16, variant: v })
+    }
+
+    /// Reduction length `k`.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Columns `n`.
+    pub fn n(&self) -> usize {
+        self.n
     }
 
     /// The variant whose layout this buffer holds.
@@ -379,11 +389,11 @@ pub fn qgemm16(
 #[derive(Clone, Debug)]
 pub struct PackedQDw16 {
     /// Channels.
-    pub c: usize,
+    pub(crate) c: usize,
     /// Kernel rows.
-    pub kh: usize,
+    pub(crate) kh: usize,
     /// Kernel columns.
-    pub kw: usize,
+    pub(crate) kw: usize,
     w8: Vec<i8>,
     w32: Vec<i32>,
     variant: &'static Q16Variant,
@@ -494,13 +504,13 @@ pub fn qdwconv16(
 #[derive(Clone, Debug)]
 pub struct PackedQConv16 {
     /// Output channels.
-    pub cout: usize,
+    pub(crate) cout: usize,
     /// Input channels per group.
-    pub cin_g: usize,
+    pub(crate) cin_g: usize,
     /// Kernel rows.
-    pub kh: usize,
+    pub(crate) kh: usize,
     /// Kernel columns.
-    pub kw: usize,
+    pub(crate) kw: usize,
     gemm: PackedQB16,
 }
 
