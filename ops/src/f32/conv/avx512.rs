@@ -157,6 +157,9 @@ unsafe fn run(
     }
 }
 
+/// # Safety
+/// Never called: the variant that reaches it needs a CPU feature that is never detected off
+/// x86-64 (the stub only keeps the variant table the same on every target).
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn run(
     _: &ConvShape,

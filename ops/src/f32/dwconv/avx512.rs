@@ -467,6 +467,9 @@ unsafe fn block_pair<const KH: usize, const KW: usize, const SW: usize, const P:
     }
 }
 
+/// # Safety
+/// Never called: the variant that reaches it needs a CPU feature that is never detected off
+/// x86-64 (the stub only keeps the variant table the same on every target).
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)] // the DwFn signature
 unsafe fn body<const KH: usize, const KW: usize, const SW: usize>(

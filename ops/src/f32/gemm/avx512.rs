@@ -127,6 +127,9 @@ unsafe fn tile(rows: usize, w: usize, t: &TileArgs) {
     }
 }
 
+/// # Safety
+/// Never called: the variant that reaches it needs a CPU feature that is never detected off
+/// x86-64 (the stub only keeps the variant table the same on every target).
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn tile(_rows: usize, _w: usize, _t: &TileArgs) {
     unreachable!("AVX-512 is never detected off x86-64")

@@ -51,6 +51,9 @@ unsafe fn run(hw: usize, c: usize, input: &[f32], out: &mut [f32]) {
     }
 }
 
+/// # Safety
+/// Never called: the variant that reaches it needs a CPU feature that is never detected off
+/// x86-64 (the stub only keeps the variant table the same on every target).
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn run(_: usize, _: usize, _: &[f32], _: &mut [f32]) {
     unreachable!("AVX-512 is never detected off x86-64")

@@ -137,6 +137,9 @@ unsafe fn padded<const N: usize>(src: *const i8, len: usize) -> [i8; N] {
 /// One K quad of one row against `NV` weight vectors: `a4` holds the row's 4 bytes in lane
 /// `L` (of 4); `acc[v]` keeps pair sums `[c0 k01, c0 k23, c1 k01, c1 k23]` (low) and the same
 /// for columns 2, 3 (high).
+///
+/// # Safety
+/// NEON must be available (a baseline aarch64 feature); the body is register-only.
 #[inline(always)]
 unsafe fn mac_neon<const L: i32, const NV: usize>(
     acc: &mut [[int32x4_t; 2]; NV],
