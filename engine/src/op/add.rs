@@ -1,6 +1,6 @@
 //! Element-wise sum of two values of one shape.
 
-use super::{Io, OpDef, PlanCx, Planned, RunCx, StateAccess, Storage, Window};
+use super::{Io, OpDef, PlanCx, Planned, RunCx};
 use crate::error::Error;
 use stairnet_ops::f32::eltwise;
 
@@ -24,29 +24,7 @@ impl OpDef for Add {
         Ok(Planned::plain(a, a.numel()))
     }
 
-    fn storage(&self) -> Storage {
-        Storage::Fresh
-    }
-
-    fn state(&self) -> Option<StateAccess> {
-        None
-    }
-
-    fn params(&self) -> u64 {
-        0
-    }
-
-    fn packed_bytes(&self) -> usize {
-        0
-    }
-
-    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
-        Vec::new()
-    }
-
-    fn window(&self) -> Option<Window> {
-        None
-    }
+    trivial_parts!();
 
     fn run(&self, n: &usize, io: Io<'_>, _cx: &RunCx<'_>) -> Result<(), Error> {
         let b = io.second.ok_or_else(|| Error::internal("add without its second input"))?;

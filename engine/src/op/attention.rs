@@ -1,6 +1,6 @@
 //! Multi-head self-attention over fused `qkv` sequences `[s, n, 3d]` to `[s, n, d]`.
 
-use super::{Io, OpDef, PlanCx, Planned, RunCx, StateAccess, Storage, Window};
+use super::{Io, OpDef, PlanCx, Planned, RunCx};
 use crate::error::Error;
 use crate::session::parallel::{for_images, for_rows};
 use crate::shape::{Layout, Shape};
@@ -54,29 +54,7 @@ impl OpDef for Attention {
         })
     }
 
-    fn storage(&self) -> Storage {
-        Storage::Fresh
-    }
-
-    fn state(&self) -> Option<StateAccess> {
-        None
-    }
-
-    fn params(&self) -> u64 {
-        0
-    }
-
-    fn packed_bytes(&self) -> usize {
-        0
-    }
-
-    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
-        Vec::new()
-    }
-
-    fn window(&self) -> Option<Window> {
-        None
-    }
+    trivial_parts!();
 
     fn run(&self, g: &AttentionGeom, io: Io<'_>, cx: &RunCx<'_>) -> Result<(), Error> {
         let AttentionGeom { seqs, n, d, heads } = *g;

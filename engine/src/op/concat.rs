@@ -1,6 +1,6 @@
 //! Channel concatenation of two values whose other axes agree (first input first).
 
-use super::{Io, OpDef, PlanCx, Planned, RunCx, StateAccess, Storage, Window};
+use super::{Io, OpDef, PlanCx, Planned, RunCx};
 use crate::error::Error;
 use stairnet_ops::f32::patches;
 
@@ -35,29 +35,7 @@ impl OpDef for Concat {
         Ok(Planned::plain(a.with_c(a.c() + b.c()), geom))
     }
 
-    fn storage(&self) -> Storage {
-        Storage::Fresh
-    }
-
-    fn state(&self) -> Option<StateAccess> {
-        None
-    }
-
-    fn params(&self) -> u64 {
-        0
-    }
-
-    fn packed_bytes(&self) -> usize {
-        0
-    }
-
-    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
-        Vec::new()
-    }
-
-    fn window(&self) -> Option<Window> {
-        None
-    }
+    trivial_parts!();
 
     fn run(&self, g: &ConcatGeom, io: Io<'_>, _cx: &RunCx<'_>) -> Result<(), Error> {
         let b = io.second.ok_or_else(|| Error::internal("concat without its second input"))?;

@@ -1,6 +1,6 @@
 //! The last step of each sequence: `[n, t, c]` to `[n, c]` (a sequence-to-one head).
 
-use super::{Io, OpDef, PlanCx, Planned, RunCx, StateAccess, Storage, Window};
+use super::{Io, OpDef, PlanCx, Planned, RunCx};
 use crate::error::Error;
 use crate::shape::{Layout, Shape};
 
@@ -24,29 +24,7 @@ impl OpDef for LastStep {
         Ok(Planned::plain(Shape::nc(x.n(), x.c()), x))
     }
 
-    fn storage(&self) -> Storage {
-        Storage::Fresh
-    }
-
-    fn state(&self) -> Option<StateAccess> {
-        None
-    }
-
-    fn params(&self) -> u64 {
-        0
-    }
-
-    fn packed_bytes(&self) -> usize {
-        0
-    }
-
-    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
-        Vec::new()
-    }
-
-    fn window(&self) -> Option<Window> {
-        None
-    }
+    trivial_parts!();
 
     fn run(&self, x: &Shape, io: Io<'_>, _cx: &RunCx<'_>) -> Result<(), Error> {
         let (t, c) = (x.t(), x.c());

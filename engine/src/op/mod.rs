@@ -5,6 +5,36 @@
 //! file, so a new op is a module plus one line there; a module that leaves out a piece of the
 //! trait does not compile.
 
+/// The `OpDef` methods of an op with no weights, no state, no value references and a fresh
+/// output (element-wise and data-movement ops), written once.
+macro_rules! trivial_parts {
+    () => {
+        fn storage(&self) -> super::Storage {
+            super::Storage::Fresh
+        }
+
+        fn state(&self) -> Option<super::StateAccess> {
+            None
+        }
+
+        fn params(&self) -> u64 {
+            0
+        }
+
+        fn packed_bytes(&self) -> usize {
+            0
+        }
+
+        fn window(&self) -> Option<super::Window> {
+            None
+        }
+
+        fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
+            Vec::new()
+        }
+    };
+}
+
 pub mod add;
 pub mod attention;
 pub mod concat;

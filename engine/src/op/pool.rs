@@ -1,6 +1,6 @@
 //! Global average pooling: images `[n, h, w, c]` to vectors `[n, c]`.
 
-use super::{Io, OpDef, PlanCx, Planned, RunCx, StateAccess, Storage, Window};
+use super::{Io, OpDef, PlanCx, Planned, RunCx};
 use crate::error::Error;
 use crate::shape::{Layout, Shape};
 use stairnet_ops::f32::pool;
@@ -36,29 +36,7 @@ impl OpDef for GlobalAvgPool {
         Ok(Planned::plain(Shape::nc(x.n(), x.c()), geom))
     }
 
-    fn storage(&self) -> Storage {
-        Storage::Fresh
-    }
-
-    fn state(&self) -> Option<StateAccess> {
-        None
-    }
-
-    fn params(&self) -> u64 {
-        0
-    }
-
-    fn packed_bytes(&self) -> usize {
-        0
-    }
-
-    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
-        Vec::new()
-    }
-
-    fn window(&self) -> Option<Window> {
-        None
-    }
+    trivial_parts!();
 
     fn run(&self, g: &PoolGeom, io: Io<'_>, cx: &RunCx<'_>) -> Result<(), Error> {
         let PoolGeom { images, hw, c } = *g;

@@ -1,6 +1,6 @@
 //! MobileViT 2x2 unfold: images `[b, h, w, c]` (even `h`, `w`) to sequences `[4b, hw/4, c]`.
 
-use super::{Io, OpDef, PlanCx, Planned, RunCx, StateAccess, Storage, Window};
+use super::{Io, OpDef, PlanCx, Planned, RunCx};
 use crate::error::Error;
 use crate::shape::{Layout, Shape};
 use stairnet_ops::f32::patches;
@@ -33,29 +33,7 @@ impl OpDef for Unfold2x2 {
         Ok(Planned::plain(Shape::ntc(x.n() * 4, x.h() * x.w() / 4, x.c()), x))
     }
 
-    fn storage(&self) -> Storage {
-        Storage::Fresh
-    }
-
-    fn state(&self) -> Option<StateAccess> {
-        None
-    }
-
-    fn params(&self) -> u64 {
-        0
-    }
-
-    fn packed_bytes(&self) -> usize {
-        0
-    }
-
-    fn value_refs(&mut self) -> Vec<&mut crate::graph::ValueId> {
-        Vec::new()
-    }
-
-    fn window(&self) -> Option<Window> {
-        None
-    }
+    trivial_parts!();
 
     fn run(&self, x: &Shape, io: Io<'_>, _cx: &RunCx<'_>) -> Result<(), Error> {
         patches::unfold_2x2(x.n(), x.h(), x.w(), x.c(), io.x, io.out);
